@@ -1,0 +1,1 @@
+"""The roller-rig operator package: loop, safety, operator interface, logging, CLI."""

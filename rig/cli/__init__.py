@@ -1,0 +1,67 @@
+"""The ``rig`` command line: one module per subcommand.
+
+Every module ``rig/cli/cmd_<name>.py`` defines ``NAME`` (the subcommand), ``HELP``
+(one line), ``add_arguments(parser)`` and ``run(args) -> int``. They are found by
+name at start-up and imported lazily, so ``rig --help`` stays fast and one broken
+optional dependency does not take down unrelated subcommands.
+
+Expected failures raise :class:`rig.errors.RigError`; ``main`` prints
+``error: ...`` and exits 2 for them. ``--debug`` shows the traceback instead.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import pkgutil
+import sys
+from collections.abc import Sequence
+from types import ModuleType
+
+from rig.errors import RigError
+
+
+def _command_modules() -> dict[str, str]:
+    """Map subcommand name to module name, from the files in this package."""
+    names: dict[str, str] = {}
+    for info in pkgutil.iter_modules(__path__):
+        if info.name.startswith("cmd_"):
+            names[info.name[4:].replace("_", "-")] = f"{__name__}.{info.name}"
+    return dict(sorted(names.items()))
+
+
+def build_parser() -> tuple[argparse.ArgumentParser, dict[str, ModuleType]]:
+    """Build the top-level parser with every subcommand registered."""
+    parser = argparse.ArgumentParser(
+        prog="rig",
+        description="Roller-rig HIL controller for the DLR 1:5 Experimental Running Gear.",
+    )
+    parser.add_argument("--debug", action="store_true", help="show tracebacks on errors")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    modules: dict[str, ModuleType] = {}
+    for name, modname in _command_modules().items():
+        mod = importlib.import_module(modname)
+        p = sub.add_parser(name, help=mod.HELP, description=mod.HELP)
+        mod.add_arguments(p)
+        modules[name] = mod
+    return parser, modules
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``rig`` console script; returns the exit status."""
+    parser, modules = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        status: int = modules[args.command].run(args)
+        return status
+    except RigError as exc:
+        if args.debug:
+            raise
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,869 @@
+"""MCAP recorder: a writer thread behind a bounded queue, crash-safe, Foxglove-readable.
+
+Producers (the control loop, the plant simulator, the operator interface) register
+channels before :meth:`Recorder.start` and then call :meth:`Recorder.push` or
+:meth:`Recorder.push_frame` with a channel id, a time stamp in nanoseconds and a
+tuple of values. Those calls never block, never do JSON and never raise on a full
+queue or a failed file: they append a tuple to the queue and return ``True``, or
+count a drop and return ``False``.
+
+The queue
+    An unbounded :class:`collections.deque` used as a bounded queue: ``push`` checks
+    ``len(queue) >= queue_capacity`` first and, when full, counts a drop and returns
+    ``False``; the newest message is the one dropped and nothing already queued is
+    overwritten (a ``deque(maxlen=...)`` would silently discard the oldest instead).
+    ``deque.append`` and ``deque.popleft`` are atomic under the GIL, so any thread may
+    push. With a single producing thread the counters are exact
+    (``pushed == written + dropped + invalid``); with several producers the capacity
+    check may be passed by one extra message per concurrent producer.
+
+The writer thread
+    Pops tuples, builds one JSON object per message from the channel's field names,
+    and adds it to the MCAP file. Chunking is driven by the recorder, not by the
+    mcap library: a chunk is closed when its uncompressed size reaches
+    ``chunk_size`` or when ``flush_interval_s`` has passed, and every closed chunk is
+    flushed to the operating system at once (``fsync`` optionally). A SIGKILL of the
+    process therefore loses only the chunk in progress; the file stays readable with
+    :mod:`rig.logread`, which tolerates the missing footer.
+
+Failures
+    Any error writing the file (a full disk, an I/O error) stops the recording: the
+    state becomes ``failed`` with the error text, later pushes return ``False`` and
+    the caller's thread never sees an exception. :meth:`Recorder.status` reports the
+    state, the counts and the error.
+
+Time stamps
+    ``t_ns`` is written as the MCAP log time and publish time, in nanoseconds, on
+    whatever clock the caller uses (the loop's monotonic clock or wall clock);
+    metadata record ``rig.recording`` holds both clocks at the start so readers can
+    convert.
+"""
+
+from __future__ import annotations
+
+import base64
+import collections
+import dataclasses
+import json
+import math
+import os
+import re
+import socket
+import threading
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from datetime import datetime
+from pathlib import Path
+from typing import IO, Any, Final, Literal
+
+from mcap.writer import CompressionType, IndexType, Writer
+
+from rig.config import CONFIG_DIR, bounded, from_table, load_toml
+from rig.errors import ConfigError, InitializationError, OperationError
+
+CAN_FRAME_SCHEMA: Final = "rig.CanFrame"
+"""Schema name of CAN frame channels (see :meth:`Recorder.register_frame_channel`)."""
+TRANSITION_SCHEMA: Final = "rig.StateTransition"
+"""Schema name of state-transition channels: fields from_state, to_state, reason."""
+FAULT_SCHEMA: Final = "rig.Fault"
+"""Schema name of fault channels: fields code, message."""
+RECORDER_STATUS_SCHEMA: Final = "rig.RecorderStatus"
+"""Schema name of the recorder's own status channel."""
+RECORDER_STATUS_TOPIC: Final = "/rig/recorder/status"
+"""Topic of the recorder's own status channel, written by the writer thread."""
+RECORDING_METADATA: Final = "rig.recording"
+"""Metadata record written at start: clocks, host, tag, file name."""
+CONFIG_METADATA: Final = "rig.config"
+"""Metadata record with the resolved configuration, flattened to dotted keys."""
+SUMMARY_METADATA: Final = "rig.recorder.summary"
+"""Metadata record written at a clean stop: written, dropped and invalid counts."""
+CONFIG_ATTACHMENT: Final = "config.json"
+DBC_ATTACHMENT: Final = "rig.dbc"
+
+JsonType = Literal["number", "integer", "boolean", "string"]
+_JSON_TYPES: Final = ("number", "integer", "boolean", "string")
+_TOPIC_RE: Final = re.compile(r"^/?[A-Za-z0-9_][A-Za-z0-9_./-]*$")
+_FIELD_RE: Final = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
+_TAG_RE: Final = re.compile(r"^[A-Za-z0-9_.-]+$")
+_MESSAGE_RECORD_OVERHEAD: Final = 31
+"""Bytes of an MCAP Message record besides its data: opcode 1, length 8, channel 2,
+sequence 4, log time 8, publish time 8."""
+
+RecorderState = Literal["idle", "recording", "stopped", "failed"]
+
+
+@dataclass(frozen=True)
+class RecorderConfig:
+    """Recorder settings, from config/recorder.toml ``[recorder]``."""
+
+    enabled: bool = bounded(default=True)
+    """Record from start-up in the main job and the daemon."""
+    directory: str = bounded(default="recordings")
+    """Directory of the recordings, relative to the working directory unless absolute."""
+    file_name: str = bounded(default="%Y%m%d-%H%M%S-{tag}.mcap")
+    """File name: strftime codes (local time at start) and ``{tag}``; must end in .mcap."""
+    default_tag: str = bounded(default="run")
+    """Tag used when start() is given none."""
+    queue_capacity: int = bounded(ge=16, le=10_000_000, default=65536)
+    """Messages the queue holds before push() drops."""
+    chunk_size: int = bounded(ge=1024, le=64 * 1024 * 1024, unit="B", default=65536)
+    """Uncompressed bytes after which a chunk is closed and flushed to the OS."""
+    flush_interval_s: float = bounded(gt=0.0, le=60.0, unit="s", default=0.25)
+    """Longest time a written message waits in an open chunk."""
+    compression: str = bounded(choices=("zstd", "lz4", "none"), default="zstd")
+    """Chunk compression."""
+    poll_interval_s: float = bounded(gt=0.0, le=0.1, unit="s", default=0.002)
+    """Writer thread's sleep when the queue is empty."""
+    status_interval_s: float = bounded(gt=0.0, le=60.0, unit="s", default=1.0)
+    """Period of the recorder status messages in the file."""
+    fsync: bool = bounded(default=False)
+    """fsync after every chunk (survives power loss, not only a process kill)."""
+
+    def __post_init__(self) -> None:
+        if not self.file_name.endswith(".mcap") or "/" in self.file_name:
+            raise ValueError(
+                f"file_name {self.file_name!r} must be a plain name ending in .mcap"
+            )
+        if not _TAG_RE.match(self.default_tag):
+            raise ValueError(f"default_tag {self.default_tag!r} may hold only A-Z a-z 0-9 _ . -")
+        if not self.directory:
+            raise ValueError("directory must not be empty")
+
+
+def load_recorder_config(path: str | Path | None = None) -> RecorderConfig:
+    """Load ``[recorder]`` from ``path`` (default config/recorder.toml)."""
+    p = Path(path) if path is not None else CONFIG_DIR / "recorder.toml"
+    doc = load_toml(p)
+    if "recorder" not in doc:
+        raise ConfigError(f"{p}: missing table [recorder]")
+    return from_table(RecorderConfig, doc["recorder"], f"{p} [recorder]")
+
+
+@dataclass(frozen=True)
+class Field:
+    """One field of a channel: JSON name, JSON Schema type, SI unit, description."""
+
+    name: str
+    type: JsonType = "number"
+    unit: str = ""
+    description: str = ""
+
+
+@dataclass(frozen=True)
+class ChannelSpec:
+    """A registered channel: topic, schema name, JSON Schema and ordered field names."""
+
+    id: int
+    topic: str
+    schema_name: str
+    schema: Mapping[str, Any]
+    fields: tuple[str, ...]
+    kind: Literal["record", "frame"]
+    metadata: Mapping[str, str]
+
+
+@dataclass(frozen=True)
+class RecorderStatus:
+    """A snapshot of the recorder, safe to publish as telemetry.
+
+    state: idle (never started), recording, stopped (cleanly), failed (error holds why).
+    written: messages written to the file; durable: of those, messages in chunks
+    already handed to the operating system (they survive a process kill);
+    dropped: pushes refused because the queue was full; invalid: messages the writer
+    could not encode (wrong arity, unknown channel, unserialisable value);
+    queue_depth: messages waiting; bytes_written: file size so far [B].
+    """
+
+    state: RecorderState
+    path: str
+    error: str
+    written: int
+    durable: int
+    dropped: int
+    invalid: int
+    queue_depth: int
+    chunks: int
+    bytes_written: int
+
+
+def _flatten(prefix: str, value: Any, out: dict[str, str]) -> None:
+    if isinstance(value, Mapping):
+        for k, v in value.items():
+            _flatten(f"{prefix}.{k}" if prefix else str(k), v, out)
+    else:
+        out[prefix] = json.dumps(value, default=str)
+
+
+def _to_builtin(obj: Any) -> Any:
+    """JSON fallback for numpy scalars and bytes."""
+    item = getattr(obj, "item", None)
+    if callable(item):
+        return item()
+    if isinstance(obj, (bytes, bytearray, memoryview)):
+        return base64.b64encode(bytes(obj)).decode("ascii")
+    raise TypeError(f"value {obj!r} of type {type(obj).__name__} is not JSON serialisable")
+
+
+def _sanitize(values: Sequence[Any]) -> list[Any]:
+    """Replace non-finite floats (not valid JSON) by None (JSON null)."""
+    return [None if isinstance(v, float) and not math.isfinite(v) else v for v in values]
+
+
+_ENCODER: Final = json.JSONEncoder(
+    allow_nan=False, separators=(",", ":"), default=_to_builtin, ensure_ascii=True
+)
+
+
+def _record_schema(schema_name: str, fields: Sequence[Field], description: str) -> dict[str, Any]:
+    props: dict[str, Any] = {}
+    for f in fields:
+        prop: dict[str, Any] = {"type": f.type}
+        text = f.description
+        if f.unit:
+            text = f"{text} [{f.unit}]".strip()
+        if text:
+            prop["description"] = text
+        props[f.name] = prop
+    schema: dict[str, Any] = {
+        "title": schema_name,
+        "type": "object",
+        "properties": props,
+        "required": [f.name for f in fields],
+    }
+    if description:
+        schema["description"] = description
+    return schema
+
+
+FRAME_FIELDS: Final = (
+    "timestamp",
+    "id",
+    "is_fd",
+    "is_extended",
+    "is_error",
+    "bitrate_switch",
+    "error_state_indicator",
+    "dlc",
+    "data",
+    "data_hex",
+)
+
+FRAME_JSON_SCHEMA: Final[Mapping[str, Any]] = {
+    "title": CAN_FRAME_SCHEMA,
+    "type": "object",
+    "description": "One CAN or CAN FD frame as seen on the bus.",
+    "properties": {
+        "timestamp": {
+            "type": "object",
+            "title": "time",
+            "description": "Frame time (the message log time split in seconds and nanoseconds)",
+            "properties": {
+                "sec": {"type": "integer", "minimum": 0},
+                "nsec": {"type": "integer", "minimum": 0, "maximum": 999999999},
+            },
+        },
+        "id": {"type": "integer", "description": "Arbitration id (11 or 29 bit)"},
+        "is_fd": {"type": "boolean"},
+        "is_extended": {"type": "boolean", "description": "29-bit identifier"},
+        "is_error": {"type": "boolean", "description": "Error frame"},
+        "bitrate_switch": {"type": "boolean", "description": "CAN FD BRS flag"},
+        "error_state_indicator": {"type": "boolean", "description": "CAN FD ESI flag"},
+        "dlc": {"type": "integer", "description": "Data length [B]"},
+        "data": {"type": "string", "contentEncoding": "base64"},
+        "data_hex": {"type": "string", "description": "Data as upper-case hex, for humans"},
+    },
+    "required": list(FRAME_FIELDS),
+}
+
+_RECORDER_STATUS_FIELDS: Final = (
+    Field("written", "integer", description="messages written so far"),
+    Field("dropped", "integer", description="pushes refused because the queue was full"),
+    Field("invalid", "integer", description="messages that could not be encoded"),
+    Field("queue_depth", "integer", description="messages waiting in the queue"),
+)
+
+
+def _encode_frame(t_ns: int, values: tuple[Any, ...]) -> bytes:
+    can_id, is_fd, is_ext, is_err, brs, esi, dlc, data = values
+    sec, nsec = divmod(t_ns, 1_000_000_000)
+    obj = {
+        "timestamp": {"sec": sec, "nsec": nsec},
+        "id": int(can_id),
+        "is_fd": bool(is_fd),
+        "is_extended": bool(is_ext),
+        "is_error": bool(is_err),
+        "bitrate_switch": bool(brs),
+        "error_state_indicator": bool(esi),
+        "dlc": int(dlc),
+        "data": base64.b64encode(data).decode("ascii"),
+        "data_hex": data.hex().upper(),
+    }
+    return _ENCODER.encode(obj).encode("ascii")
+
+
+def _record_encoder(fields: tuple[str, ...]) -> Callable[[int, tuple[Any, ...]], bytes]:
+    n = len(fields)
+
+    def encode(t_ns: int, values: tuple[Any, ...]) -> bytes:
+        if len(values) != n:
+            raise ValueError(f"{len(values)} values for {n} fields {fields}")
+        try:
+            text = _ENCODER.encode(dict(zip(fields, values, strict=True)))
+        except ValueError:
+            text = _ENCODER.encode(dict(zip(fields, _sanitize(values), strict=True)))
+        return text.encode("ascii")
+
+    return encode
+
+
+_COMPRESSION: Final = {
+    "zstd": CompressionType.ZSTD,
+    "lz4": CompressionType.LZ4,
+    "none": CompressionType.NONE,
+}
+
+
+class Recorder:
+    """MCAP recorder with a non-blocking push API and its own writer thread.
+
+    ``dbc_text`` and ``resolved_config`` (the configuration the run uses, a nested
+    mapping) are stored in every file this recorder writes, as attachments
+    ``rig.dbc`` and ``config.json`` and as metadata ``rig.config``; :meth:`start` may
+    replace them. Register channels before the first :meth:`start`.
+    """
+
+    def __init__(
+        self,
+        config: RecorderConfig | None = None,
+        *,
+        dbc_text: str | None = None,
+        resolved_config: Mapping[str, Any] | None = None,
+    ) -> None:
+        self.config = config if config is not None else RecorderConfig()
+        self._dbc_text = dbc_text
+        self._resolved_config = resolved_config
+        self._specs: list[ChannelSpec | None] = [None]  # index = channel id (ids start at 1)
+        self._encoders: list[Callable[[int, tuple[Any, ...]], bytes] | None] = [None]
+        self._topics: set[str] = set()
+        self._queue: collections.deque[tuple[int, int, tuple[Any, ...]]] = collections.deque()
+        self._capacity = self.config.queue_capacity
+        self._accepting = False
+        self._stop_requested = False
+        self._thread: threading.Thread | None = None
+        self._lock = threading.Lock()  # start/stop only, never taken by push
+        self._state: RecorderState = "idle"
+        self._path = ""
+        self._error = ""
+        self._written = 0
+        self._durable = 0
+        self._dropped = 0
+        self._invalid = 0
+        self._chunks = 0
+        self._bytes = 0
+        self._last_invalid = ""
+
+    # ------------------------------------------------------------------ set-up
+    def _add_spec(
+        self,
+        topic: str,
+        schema_name: str,
+        schema: Mapping[str, Any],
+        fields: tuple[str, ...],
+        kind: Literal["record", "frame"],
+        metadata: Mapping[str, str],
+        encoder: Callable[[int, tuple[Any, ...]], bytes],
+    ) -> int:
+        if self._thread is not None:
+            raise InitializationError(f"channel {topic!r}: register channels before start()")
+        if not _TOPIC_RE.match(topic):
+            raise InitializationError(f"channel topic {topic!r} is not a valid topic name")
+        if topic in self._topics or topic == RECORDER_STATUS_TOPIC:
+            raise InitializationError(f"channel topic {topic!r} is registered twice")
+        if not schema_name:
+            raise InitializationError(f"channel {topic!r}: empty schema name")
+        cid = len(self._specs)
+        self._specs.append(
+            ChannelSpec(cid, topic, schema_name, schema, fields, kind, dict(metadata))
+        )
+        self._encoders.append(encoder)
+        self._topics.add(topic)
+        return cid
+
+    def register_channel(
+        self,
+        topic: str,
+        schema_name: str,
+        fields: Sequence[str | Field],
+        *,
+        description: str = "",
+        metadata: Mapping[str, str] | None = None,
+    ) -> int:
+        """Register a record channel; returns its id for :meth:`push`.
+
+        ``fields`` are the ordered field names of the value tuples, each a
+        :class:`Field` or a plain name (a number). The JSON Schema is generated
+        with ``title = schema_name`` and one typed property per field, so Foxglove
+        plots ``/topic.field`` directly.
+        """
+        specs = [f if isinstance(f, Field) else Field(f) for f in fields]
+        if not specs:
+            raise InitializationError(f"channel {topic!r}: no fields")
+        names = tuple(f.name for f in specs)
+        for f in specs:
+            if not _FIELD_RE.match(f.name):
+                raise InitializationError(f"channel {topic!r}: bad field name {f.name!r}")
+            if f.type not in _JSON_TYPES:
+                raise InitializationError(
+                    f"channel {topic!r}: field {f.name!r} has type {f.type!r}, "
+                    f"expected one of {', '.join(_JSON_TYPES)}"
+                )
+        if len(set(names)) != len(names):
+            raise InitializationError(f"channel {topic!r}: duplicate field names in {names}")
+        schema = _record_schema(schema_name, specs, description)
+        return self._add_spec(
+            topic, schema_name, schema, names, "record", metadata or {}, _record_encoder(names)
+        )
+
+    def register_frame_channel(
+        self, topic: str, *, bus: str = "can0", direction: Literal["rx", "tx"] = "rx"
+    ) -> int:
+        """Register a CAN frame channel (schema ``rig.CanFrame``); returns its id.
+
+        ``bus`` (the interface name, e.g. ``can0``) and ``direction`` go into the
+        channel metadata; ``rig log export --format candump`` uses them.
+        """
+        if direction not in ("rx", "tx"):
+            raise InitializationError(f"frame channel {topic!r}: direction must be rx or tx")
+        if not bus or any(c.isspace() for c in bus):
+            raise InitializationError(f"frame channel {topic!r}: bad bus name {bus!r}")
+        return self._add_spec(
+            topic,
+            CAN_FRAME_SCHEMA,
+            FRAME_JSON_SCHEMA,
+            FRAME_FIELDS,
+            "frame",
+            {"bus": bus, "direction": direction},
+            _encode_frame,
+        )
+
+    def register_transition_channel(self, topic: str = "/rig/state/transitions") -> int:
+        """Register a state-transition channel: push (from_state, to_state, reason)."""
+        return self.register_channel(
+            topic,
+            TRANSITION_SCHEMA,
+            [
+                Field("from_state", "string"),
+                Field("to_state", "string"),
+                Field("reason", "string"),
+            ],
+            description="A transition of the safety state machine",
+        )
+
+    def register_fault_channel(self, topic: str = "/rig/faults") -> int:
+        """Register a fault channel: push (code, message)."""
+        return self.register_channel(
+            topic,
+            FAULT_SCHEMA,
+            [Field("code", "string"), Field("message", "string")],
+            description="A fault raised by a watchdog or a driver",
+        )
+
+    @property
+    def channels(self) -> tuple[ChannelSpec, ...]:
+        """The registered channels, in id order."""
+        return tuple(s for s in self._specs if s is not None)
+
+    # ------------------------------------------------------------------ hot path
+    def push(self, channel_id: int, t_ns: int, values: tuple[Any, ...]) -> bool:
+        """Queue one message; never blocks, never raises. Call from the control loop.
+
+        ``t_ns``: time stamp [ns]; ``values``: an immutable tuple in the channel's
+        field order. Returns ``False`` when not recording, or when the queue is full
+        (counted in ``status().dropped``).
+        """
+        if not self._accepting:
+            return False
+        queue = self._queue
+        if len(queue) >= self._capacity:
+            self._dropped += 1
+            return False
+        queue.append((channel_id, t_ns, values))
+        return True
+
+    def push_frame(
+        self,
+        channel_id: int,
+        t_ns: int,
+        can_id: int,
+        is_fd: bool,
+        is_extended: bool,
+        is_error: bool,
+        dlc: int,
+        data_bytes: bytes | bytearray,
+        bitrate_switch: bool = False,
+        error_state_indicator: bool = False,
+    ) -> bool:
+        """Queue one CAN frame on a frame channel; never blocks, never raises.
+
+        ``dlc`` is the data length in bytes. A ``bytearray`` is copied (the caller may
+        reuse its buffer); ``bytes`` are kept as they are.
+        """
+        if not self._accepting:
+            return False
+        queue = self._queue
+        if len(queue) >= self._capacity:
+            self._dropped += 1
+            return False
+        queue.append(
+            (
+                channel_id,
+                t_ns,
+                (
+                    can_id,
+                    is_fd,
+                    is_extended,
+                    is_error,
+                    bitrate_switch,
+                    error_state_indicator,
+                    dlc,
+                    bytes(data_bytes),
+                ),
+            )
+        )
+        return True
+
+    # ------------------------------------------------------------------ control
+    def make_path(self, tag: str | None = None, now: datetime | None = None) -> Path:
+        """The next recording path from the naming scheme (not yet existing)."""
+        tag = tag if tag is not None else self.config.default_tag
+        if not _TAG_RE.match(tag):
+            raise OperationError(f"recording tag {tag!r} may hold only A-Z a-z 0-9 _ . -")
+        stamp = (now or datetime.now()).strftime(self.config.file_name.replace("{tag}", "\0"))
+        name = stamp.replace("\0", tag)
+        base = Path(self.config.directory) / name
+        path = base
+        n = 1
+        while path.exists():
+            path = base.with_name(f"{base.stem}-{n}{base.suffix}")
+            n += 1
+        return path
+
+    def start(
+        self,
+        path: str | Path | None = None,
+        *,
+        tag: str | None = None,
+        dbc_text: str | None = None,
+        resolved_config: Mapping[str, Any] | None = None,
+    ) -> Path:
+        """Open a new recording and start the writer thread; returns the file path.
+
+        ``path`` defaults to the naming scheme with ``tag``. Raises
+        :class:`InitializationError` when the file cannot be created and
+        :class:`OperationError` when already recording. Errors writing the file
+        after this returns are reported in :meth:`status`, not raised.
+        """
+        with self._lock:
+            if self._thread is not None and self._thread.is_alive():
+                raise OperationError(f"already recording to {self._path}")
+            if len(self._specs) == 1:
+                raise InitializationError("no channel registered before start()")
+            if dbc_text is not None:
+                self._dbc_text = dbc_text
+            if resolved_config is not None:
+                self._resolved_config = resolved_config
+            p = Path(path) if path is not None else self.make_path(tag)
+            try:
+                p.parent.mkdir(parents=True, exist_ok=True)
+                stream = open(p, "wb")  # noqa: SIM115 - closed by the writer thread
+            except OSError as exc:
+                self._state = "failed"
+                self._error = f"cannot create {p}: {exc}"
+                raise InitializationError(self._error) from exc
+            self._queue.clear()
+            self._path = str(p)
+            self._error = ""
+            self._written = self._durable = self._dropped = self._invalid = 0
+            self._chunks = self._bytes = 0
+            self._last_invalid = ""
+            self._stop_requested = False
+            self._state = "recording"
+            self._accepting = True
+            context = _FileContext(
+                path=p,
+                tag=tag if tag is not None else self.config.default_tag,
+                dbc_text=self._dbc_text,
+                resolved_config=self._resolved_config,
+            )
+            self._thread = threading.Thread(
+                target=self._run, args=(stream, context), name="rig-recorder", daemon=True
+            )
+            self._thread.start()
+            return p
+
+    def stop(self, timeout_s: float = 30.0) -> RecorderStatus:
+        """Stop accepting, write what is queued, finish the file; returns the status.
+
+        Safe to call when not recording. Raises :class:`OperationError` only if the
+        writer thread does not finish within ``timeout_s`` [s].
+        """
+        with self._lock:
+            self._accepting = False
+            self._stop_requested = True
+            thread = self._thread
+            if thread is not None:
+                thread.join(timeout_s)
+                if thread.is_alive():
+                    raise OperationError(
+                        f"recorder writer did not finish {self._path} within {timeout_s} s"
+                    )
+                self._thread = None
+            return self.status()
+
+    def status(self) -> RecorderStatus:
+        """A snapshot of state and counters; callable from any thread."""
+        return RecorderStatus(
+            state=self._state,
+            path=self._path,
+            error=self._error,
+            written=self._written,
+            durable=self._durable,
+            dropped=self._dropped,
+            invalid=self._invalid,
+            queue_depth=len(self._queue),
+            chunks=self._chunks,
+            bytes_written=self._bytes,
+        )
+
+    @property
+    def last_invalid(self) -> str:
+        """Why the most recent invalid message was refused ("" when none was)."""
+        return self._last_invalid
+
+    @property
+    def recording(self) -> bool:
+        """True while pushes are accepted."""
+        return self._accepting
+
+    # ------------------------------------------------------------------ writer thread
+    def _run(self, stream: IO[bytes], context: _FileContext) -> None:
+        file = _McapFile(self, stream, context)
+        try:
+            file.open()
+            file.loop()
+            file.close()
+            self._state = "stopped"
+        except Exception as exc:  # any failure stops the recording, never raises out
+            self._accepting = False
+            self._error = f"write error on {context.path}: {type(exc).__name__}: {exc}"
+            self._state = "failed"
+            file.abandon()
+
+
+@dataclass(frozen=True)
+class _FileContext:
+    path: Path
+    tag: str
+    dbc_text: str | None
+    resolved_config: Mapping[str, Any] | None
+
+
+class _McapFile:
+    """The writer thread's side of one recording (not thread-safe, one thread only)."""
+
+    def __init__(self, rec: Recorder, stream: IO[bytes], context: _FileContext) -> None:
+        self.rec = rec
+        self.stream = stream
+        self.context = context
+        cfg = rec.config
+        self.writer = Writer(
+            stream,
+            chunk_size=2**62,  # chunks are closed by _close_chunk, never by the library
+            compression=_COMPRESSION[cfg.compression],
+            index_types=IndexType.ALL,
+        )
+        self.mcap_ids: list[int] = [0]
+        self.encoders = list(rec._encoders)
+        self.status_id = 0
+        self.chunk_bytes = 0
+        self.chunk_messages = 0
+        self.last_t_ns: int | None = None
+
+    def open(self) -> None:
+        rec, ctx, w = self.rec, self.context, self.writer
+        w.start(profile="", library="rig.recorder")
+        schema_ids: dict[tuple[str, str], int] = {}
+        for spec in rec.channels:
+            data = json.dumps(spec.schema, sort_keys=False)
+            key = (spec.schema_name, data)
+            if key not in schema_ids:
+                schema_ids[key] = w.register_schema(
+                    name=spec.schema_name, encoding="jsonschema", data=data.encode()
+                )
+            meta = dict(spec.metadata)
+            meta["fields"] = ",".join(spec.fields)
+            self.mcap_ids.append(
+                w.register_channel(
+                    topic=spec.topic,
+                    message_encoding="json",
+                    schema_id=schema_ids[key],
+                    metadata=meta,
+                )
+            )
+        status_schema = _record_schema(
+            RECORDER_STATUS_SCHEMA, _RECORDER_STATUS_FIELDS, "The recorder's own counters"
+        )
+        sid = w.register_schema(
+            name=RECORDER_STATUS_SCHEMA,
+            encoding="jsonschema",
+            data=json.dumps(status_schema).encode(),
+        )
+        self.status_id = w.register_channel(
+            topic=RECORDER_STATUS_TOPIC,
+            message_encoding="json",
+            schema_id=sid,
+            metadata={"fields": ",".join(f.name for f in _RECORDER_STATUS_FIELDS)},
+        )
+        now_wall = time.time_ns()
+        w.add_metadata(
+            RECORDING_METADATA,
+            {
+                "started_wall_ns": str(now_wall),
+                "started_monotonic_ns": str(time.monotonic_ns()),
+                "host": socket.gethostname(),
+                "tag": ctx.tag,
+                "file": ctx.path.name,
+                "recorder_config": json.dumps(dataclasses.asdict(rec.config)),
+            },
+        )
+        if ctx.resolved_config is not None:
+            flat: dict[str, str] = {}
+            _flatten("", ctx.resolved_config, flat)
+            w.add_metadata(CONFIG_METADATA, flat)
+            w.add_attachment(
+                create_time=now_wall,
+                log_time=now_wall,
+                name=CONFIG_ATTACHMENT,
+                media_type="application/json",
+                data=json.dumps(ctx.resolved_config, indent=2, default=str).encode(),
+            )
+        if ctx.dbc_text is not None:
+            w.add_attachment(
+                create_time=now_wall,
+                log_time=now_wall,
+                name=DBC_ATTACHMENT,
+                media_type="text/plain",
+                data=ctx.dbc_text.encode(),
+            )
+        self.stream.flush()
+        self.rec._bytes = self.stream.tell()
+
+    def _close_chunk(self) -> None:
+        """Close the open chunk and hand it to the OS (and to disk when fsync is on)."""
+        self.writer.flush()
+        if self.rec.config.fsync:
+            os.fsync(self.stream.fileno())
+        rec = self.rec
+        rec._chunks += 1
+        rec._durable += self.chunk_messages
+        rec._bytes = self.stream.tell()
+        self.chunk_bytes = 0
+        self.chunk_messages = 0
+
+    def _write_status(self) -> None:
+        if self.last_t_ns is None:
+            return
+        rec = self.rec
+        data = _ENCODER.encode(
+            {
+                "written": rec._written,
+                "dropped": rec._dropped,
+                "invalid": rec._invalid,
+                "queue_depth": len(rec._queue),
+            }
+        ).encode()
+        self.writer.add_message(self.status_id, self.last_t_ns, data, self.last_t_ns)
+        self.chunk_bytes += _MESSAGE_RECORD_OVERHEAD + len(data)
+
+    def loop(self) -> None:
+        rec = self.rec
+        cfg = rec.config
+        queue = rec._queue
+        popleft = queue.popleft
+        add = self.writer.add_message
+        encoders = self.encoders
+        mcap_ids = self.mcap_ids
+        n_channels = len(mcap_ids)
+        chunk_size = cfg.chunk_size
+        monotonic = time.monotonic
+        last_flush = last_status = monotonic()
+        while True:
+            batch = 0
+            while queue and batch < 1024:
+                cid, t_ns, values = popleft()
+                batch += 1
+                try:
+                    if not (0 < cid < n_channels):
+                        raise ValueError(f"unknown channel id {cid!r}")
+                    encoder = encoders[cid]
+                    assert encoder is not None
+                    data = encoder(t_ns, values)
+                except Exception as exc:  # a bad message is counted, not fatal
+                    rec._invalid += 1
+                    rec._last_invalid = f"channel {cid!r}: {type(exc).__name__}: {exc}"
+                    continue
+                add(mcap_ids[cid], t_ns, data, t_ns)
+                rec._written += 1
+                self.chunk_messages += 1
+                self.last_t_ns = t_ns
+                self.chunk_bytes += _MESSAGE_RECORD_OVERHEAD + len(data)
+                if self.chunk_bytes >= chunk_size:
+                    self._close_chunk()
+                    last_flush = monotonic()
+            now = monotonic()
+            if now - last_status >= cfg.status_interval_s:
+                self._write_status()
+                last_status = now
+            if self.chunk_bytes and now - last_flush >= cfg.flush_interval_s:
+                self._close_chunk()
+                last_flush = now
+            if not queue:
+                if rec._stop_requested:
+                    return
+                time.sleep(cfg.poll_interval_s)
+
+    def close(self) -> None:
+        rec = self.rec
+        self._write_status()
+        self.writer.add_metadata(
+            SUMMARY_METADATA,
+            {
+                "written": str(rec._written),
+                "dropped": str(rec._dropped),
+                "invalid": str(rec._invalid),
+                "last_invalid": rec._last_invalid,
+                "stopped_wall_ns": str(time.time_ns()),
+            },
+        )
+        if self.chunk_bytes:
+            rec._chunks += 1
+        self.writer.finish()
+        rec._durable = rec._written
+        self.stream.flush()
+        if rec.config.fsync:
+            os.fsync(self.stream.fileno())
+        rec._bytes = self.stream.tell()
+        self.stream.close()
+
+    def abandon(self) -> None:
+        """Close the file after a failure, ignoring further errors."""
+        try:
+            self.stream.close()
+        except Exception:  # the stream is already broken; nothing more to report
+            raw = getattr(self.stream, "raw", None)
+            if raw is not None:
+                try:
+                    raw.close()
+                except OSError:
+                    pass

@@ -43,6 +43,7 @@ from __future__ import annotations
 
 import base64
 import collections
+import contextlib
 import dataclasses
 import json
 import math
@@ -863,7 +864,5 @@ class _McapFile:
         except Exception:  # the stream is already broken; nothing more to report
             raw = getattr(self.stream, "raw", None)
             if raw is not None:
-                try:
+                with contextlib.suppress(OSError):
                     raw.close()
-                except OSError:
-                    pass

@@ -1,0 +1,1 @@
+"""Bus drivers: the CAN protocol codec, end-to-end protection and transports."""

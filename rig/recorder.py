@@ -762,7 +762,7 @@ class _McapFile:
 
     def _close_chunk(self) -> None:
         """Close the open chunk and hand it to the OS (and to disk when fsync is on)."""
-        self.writer.flush()
+        self.writer.flush()  # type: ignore[no-untyped-call]
         if self.rec.config.fsync:
             os.fsync(self.stream.fileno())
         rec = self.rec
@@ -849,7 +849,7 @@ class _McapFile:
         )
         if self.chunk_bytes:
             rec._chunks += 1
-        self.writer.finish()
+        self.writer.finish()  # type: ignore[no-untyped-call]
         rec._durable = rec._written
         self.stream.flush()
         if rec.config.fsync:

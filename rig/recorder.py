@@ -123,9 +123,7 @@ class RecorderConfig:
 
     def __post_init__(self) -> None:
         if not self.file_name.endswith(".mcap") or "/" in self.file_name:
-            raise ValueError(
-                f"file_name {self.file_name!r} must be a plain name ending in .mcap"
-            )
+            raise ValueError(f"file_name {self.file_name!r} must be a plain name ending in .mcap")
         if not _TAG_RE.match(self.default_tag):
             raise ValueError(f"default_tag {self.default_tag!r} may hold only A-Z a-z 0-9 _ . -")
         if not self.directory:

@@ -371,7 +371,7 @@ def load_topic(path: str | Path, topic: str) -> dict[str, npt.NDArray[Any]]:
     cid: int | None = None
     for rec in scan.records():
         if isinstance(rec, Channel):
-            if rec.topic == topic:
+            if rec.topic == topic and cid is None:  # the summary repeats channels
                 cid = rec.id
                 fields = scan.channel_info(rec).fields
                 columns = {f: [] for f in fields}

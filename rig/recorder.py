@@ -538,8 +538,8 @@ class Recorder:
         tag = tag if tag is not None else self.config.default_tag
         if not _TAG_RE.match(tag):
             raise OperationError(f"recording tag {tag!r} may hold only A-Z a-z 0-9 _ . -")
-        stamp = (now or datetime.now()).strftime(self.config.file_name.replace("{tag}", "\0"))
-        name = stamp.replace("\0", tag)
+        when = now or datetime.now()
+        name = tag.join(when.strftime(part) for part in self.config.file_name.split("{tag}"))
         base = Path(self.config.directory) / name
         path = base
         n = 1

@@ -1,0 +1,416 @@
+"""The MCAP recorder: round trips, drop counting, crash safety, write errors, config."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from datetime import datetime
+from pathlib import Path
+
+import pytest
+from mcap.reader import make_reader
+
+from rig import logread
+from rig.config import CONFIG_DIR, from_table, load_toml
+from rig.errors import ConfigError, InitializationError, OperationError
+from rig.recorder import (
+    CAN_FRAME_SCHEMA,
+    CONFIG_ATTACHMENT,
+    CONFIG_METADATA,
+    DBC_ATTACHMENT,
+    RECORDER_STATUS_TOPIC,
+    SUMMARY_METADATA,
+    Field,
+    Recorder,
+    RecorderConfig,
+    load_recorder_config,
+)
+
+T0 = 1_700_000_000_000_000_000  # a wall-clock-like log time [ns]
+
+
+def _wait(pred: object, timeout_s: float = 5.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not pred():  # type: ignore[operator]
+        if time.monotonic() > deadline:
+            raise AssertionError("condition not reached in time")
+        time.sleep(0.005)
+
+
+def test_record_channel_round_trip(tmp_path: Path) -> None:
+    rec = Recorder(RecorderConfig(chunk_size=2048))
+    cid = rec.register_channel(
+        "/control/laser",
+        "rig.Laser",
+        [
+            Field("y_f", unit="m", description="front lateral displacement"),
+            Field("n", "integer"),
+            Field("sat", "boolean"),
+            Field("mode", "string"),
+        ],
+    )
+    path = tmp_path / "r.mcap"
+    sent = []
+    assert rec.start(path) == path
+    for i in range(500):
+        values = (i * 1e-4 - 0.01, i, i % 2 == 0, f"m{i % 3}")
+        sent.append((T0 + i * 1_000_000, values))
+        assert rec.push(cid, T0 + i * 1_000_000, values)
+    status = rec.stop()
+    assert status.state == "stopped" and status.error == ""
+    assert status.written == 500 and status.dropped == 0 and status.durable == 500
+
+    got = list(logread.iter_messages(path, "/control/laser"))
+    assert [m.log_time_ns for m in got] == [t for t, _ in sent]
+    assert [tuple(m.data[k] for k in ("y_f", "n", "sat", "mode")) for m in got] == [
+        v for _, v in sent
+    ]
+    # the schema Foxglove sees: jsonschema + json, title = schema name, typed properties
+    with path.open("rb") as fh:
+        reader = make_reader(fh)
+        summary = reader.get_summary()
+        assert summary is not None
+        ch = next(c for c in summary.channels.values() if c.topic == "/control/laser")
+        schema = summary.schemas[ch.schema_id]
+        assert (schema.name, schema.encoding, ch.message_encoding) == (
+            "rig.Laser",
+            "jsonschema",
+            "json",
+        )
+        doc = json.loads(schema.data)
+        assert doc["title"] == "rig.Laser"
+        assert {k: v["type"] for k, v in doc["properties"].items()} == {
+            "y_f": "number",
+            "n": "integer",
+            "sat": "boolean",
+            "mode": "string",
+        }
+        assert doc["properties"]["y_f"]["description"] == "front lateral displacement [m]"
+    arrays = logread.load_topic(path, "/control/laser")
+    assert arrays["t_ns"].dtype.kind == "i" and arrays["n"].dtype.kind == "i"
+    assert arrays["sat"].dtype == bool and arrays["y_f"].dtype.kind == "f"
+    assert arrays["y_f"][3] == pytest.approx(3e-4 - 0.01)
+
+
+def test_non_finite_numbers_become_null_and_nan(tmp_path: Path) -> None:
+    rec = Recorder()
+    cid = rec.register_channel("/x", "t.X", ["a", "b"])
+    path = tmp_path / "n.mcap"
+    rec.start(path)
+    rec.push(cid, T0, (math.nan, 1.0))
+    rec.push(cid, T0 + 1, (math.inf, -math.inf))
+    rec.stop()
+    msgs = list(logread.iter_messages(path, "/x"))
+    assert msgs[0].data == {"a": None, "b": 1.0}
+    arr = logread.load_topic(path, "/x")
+    assert math.isnan(arr["a"][0]) and math.isnan(arr["b"][1]) and arr["b"][0] == 1.0
+
+
+def test_frame_channel_round_trip(tmp_path: Path) -> None:
+    rec = Recorder()
+    rx = rec.register_frame_channel("/can/rx", bus="vcan0", direction="rx")
+    tx = rec.register_frame_channel("/can/tx", bus="vcan0", direction="tx")
+    path = tmp_path / "f.mcap"
+    rec.start(path)
+    buf = bytearray(b"\x01\x02\x03\x04")
+    assert rec.push_frame(rx, T0 + 5, 0x123, False, False, False, 4, buf)
+    buf[0] = 0xFF  # the caller reuses its buffer: the queued frame must not change
+    rec.push_frame(
+        tx, T0 + 7, 0x1ABCDEF0, True, True, False, 12, bytes(range(12)), bitrate_switch=True
+    )
+    rec.push_frame(rx, T0 + 9, 0x4, False, False, True, 8, bytes(8))
+    rec.stop()
+    frames = list(logread.iter_frames(path))
+    assert [(f.topic, f.t_ns, f.can_id, f.data) for f in frames] == [
+        ("/can/rx", T0 + 5, 0x123, b"\x01\x02\x03\x04"),
+        ("/can/tx", T0 + 7, 0x1ABCDEF0, bytes(range(12))),
+        ("/can/rx", T0 + 9, 0x4, bytes(8)),
+    ]
+    assert (frames[1].is_fd, frames[1].is_extended, frames[1].bitrate_switch) == (True,) * 3
+    assert frames[1].direction == "tx" and frames[0].bus == "vcan0"
+    assert frames[2].is_error and not frames[0].is_error
+    raw = next(iter(logread.iter_messages(path, "/can/rx"))).data
+    assert raw["timestamp"] == {"sec": T0 // 10**9, "nsec": 5}
+    assert raw["data"] == "AQIDBA==" and raw["data_hex"] == "01020304"
+    info = logread.read_info(path)
+    assert [c.schema_name for c in info.channels][:2] == [CAN_FRAME_SCHEMA] * 2
+
+
+def test_dbc_and_config_travel_inside_the_file(tmp_path: Path) -> None:
+    dbc = 'VERSION ""\n\nBO_ 256 Laser: 8 Sensor\n'
+    config = {"controller": {"kp": 1.5, "modes": ["a", "b"]}, "rate_hz": 1000}
+    rec = Recorder(dbc_text=dbc, resolved_config=config)
+    cid = rec.register_channel("/x", "t.X", ["a"])
+    path = tmp_path / "a.mcap"
+    rec.start(path, tag="bench")
+    rec.push(cid, T0, (1.0,))
+    rec.stop()
+    assert logread.read_attachment(path, DBC_ATTACHMENT).decode() == dbc
+    assert json.loads(logread.read_attachment(path, CONFIG_ATTACHMENT)) == config
+    info = logread.read_info(path)
+    assert info.metadata[CONFIG_METADATA]["controller.kp"] == "1.5"
+    assert info.metadata["rig.recording"]["tag"] == "bench"
+    assert info.complete and info.drops == 0
+
+
+def test_full_queue_counts_every_drop(tmp_path: Path) -> None:
+    # A 16-slot queue and a burst of pushes the writer cannot keep up with.
+    rec = Recorder(RecorderConfig(queue_capacity=16, poll_interval_s=0.05))
+    a = rec.register_channel("/a", "t.A", ["x", "y"])
+    f = rec.register_frame_channel("/can/rx")
+    path = tmp_path / "d.mcap"
+    rec.start(path)
+    pushed = accepted = 0
+    for i in range(5000):
+        ok = rec.push(a, T0 + i, (float(i), 0.0)) if i % 2 else rec.push_frame(
+            f, T0 + i, 0x10, False, False, False, 2, b"\x00\x01"
+        )
+        pushed += 1
+        accepted += ok
+    status = rec.stop()
+    assert status.dropped > 0
+    assert pushed == status.written + status.dropped + status.invalid
+    assert status.invalid == 0 and status.written == accepted
+    info = logread.read_info(path)
+    user = sum(c.count for c in info.channels if c.topic != RECORDER_STATUS_TOPIC)
+    assert user == status.written
+    assert info.drops == status.dropped
+    assert info.metadata[SUMMARY_METADATA]["dropped"] == str(status.dropped)
+
+
+def test_invalid_messages_are_counted_not_fatal(tmp_path: Path) -> None:
+    rec = Recorder()
+    cid = rec.register_channel("/x", "t.X", ["a", "b"])
+    path = tmp_path / "i.mcap"
+    rec.start(path)
+    assert rec.push(cid, T0, (1.0,))  # wrong arity: found by the writer, not the caller
+    assert rec.push(99, T0, (1.0, 2.0))  # unknown channel
+    assert rec.push(cid, T0 + 1, (object(), 2.0))  # not JSON serialisable
+    assert rec.push(cid, T0 + 2, (1.0, 2.0))
+    status = rec.stop()
+    assert (status.written, status.invalid, status.state) == (1, 3, "stopped")
+    assert "object" in rec.last_invalid
+    assert [m.data for m in logread.iter_messages(path, "/x")] == [{"a": 1.0, "b": 2.0}]
+
+
+_CHILD = textwrap.dedent(
+    """
+    import sys, time
+    from rig.recorder import Field, Recorder, RecorderConfig
+    path, mode, n = sys.argv[1], sys.argv[2], int(sys.argv[3])
+    rec = Recorder(RecorderConfig(chunk_size=4096, flush_interval_s=60.0,
+                                  status_interval_s=60.0))
+    cid = rec.register_channel("/seq", "test.Seq", [Field("i", "integer"), "x"])
+    rec.start(path)
+    if mode == "idle":
+        for i in range(n):
+            assert rec.push(cid, (i + 1) * 1000, (i, i * 0.5))
+        while rec.status().written < n:
+            time.sleep(0.001)
+        time.sleep(0.05)
+        print("durable", rec.status().durable, flush=True)
+        time.sleep(600)
+    else:
+        i = 0
+        while True:
+            if rec.push(cid, (i + 1) * 1000, (i, i * 0.5)):
+                i += 1
+            if i % 10 == 0:
+                time.sleep(0.001)
+            if i % 500 == 0:
+                print("durable", rec.status().durable, flush=True)
+    """
+)
+
+
+def _run_child_and_kill(path: Path, mode: str, n: int, min_durable: int) -> int:
+    proc = subprocess.Popen(
+        [sys.executable, "-c", _CHILD, str(path), mode, str(n)],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    durable = -1
+    try:
+        assert proc.stdout is not None
+        for line in proc.stdout:
+            durable = int(line.split()[1])
+            if durable >= min_durable:
+                break
+        proc.send_signal(signal.SIGKILL)
+    finally:
+        proc.kill()
+        proc.wait(10)
+    assert proc.returncode == -signal.SIGKILL
+    return durable
+
+
+def test_sigkill_loses_at_most_the_open_chunk(tmp_path: Path) -> None:
+    path = tmp_path / "killed.mcap"
+    n = 3000
+    durable = _run_child_and_kill(path, "idle", n, 0)
+    info = logread.read_info(path)
+    assert not info.complete and info.truncated_reason
+    arr = logread.load_topic(path, "/seq")
+    got = len(arr["i"])
+    # exactly the messages in closed chunks are there, in order, with their times
+    assert got == durable > 0
+    assert list(arr["i"]) == list(range(got))
+    assert list(arr["t_ns"]) == [(i + 1) * 1000 for i in range(got)]
+    # and what is lost fits in one chunk: 4096 B of records of at least 31 + 16 B
+    assert 0 <= n - got <= 4096 // (31 + 16) + 1
+
+
+def test_sigkill_while_pushing_leaves_a_readable_prefix(tmp_path: Path) -> None:
+    path = tmp_path / "busy.mcap"
+    durable = _run_child_and_kill(path, "busy", 0, 2000)
+    arr = logread.load_topic(path, "/seq")
+    got = len(arr["i"])
+    assert got >= durable >= 2000
+    assert list(arr["i"]) == list(range(got))  # no hole, no torn message
+
+
+def _push_until_failed(rec: Recorder, cid: int, timeout_s: float = 5.0) -> int:
+    deadline = time.monotonic() + timeout_s
+    i = 0
+    while rec.status().state != "failed":
+        if time.monotonic() > deadline:
+            raise AssertionError(f"recorder did not fail: {rec.status()}")
+        rec.push(cid, T0 + i, (float(i), 0.0))  # never raises, whatever the file does
+        i += 1
+        if i % 100 == 0:
+            time.sleep(0.001)
+    return i
+
+
+@pytest.mark.skipif(not os.path.exists("/dev/full"), reason="needs /dev/full")
+def test_disk_full_at_start_fails_the_recording_not_the_caller() -> None:
+    rec = Recorder()
+    cid = rec.register_channel("/x", "t.X", ["a", "b"])
+    rec.start("/dev/full")
+    _push_until_failed(rec, cid)
+    status = rec.stop()
+    assert status.state == "failed"
+    assert "No space left on device" in status.error and "/dev/full" in status.error
+    assert rec.push(cid, T0, (1.0, 2.0)) is False  # refused quietly after the failure
+
+
+@pytest.mark.skipif(
+    not (os.path.exists("/dev/full") and os.path.isdir("/proc/self/fd")),
+    reason="needs /dev/full and /proc",
+)
+def test_disk_full_mid_recording(tmp_path: Path) -> None:
+    rec = Recorder(RecorderConfig(chunk_size=1024))
+    cid = rec.register_channel("/x", "t.X", ["a", "b"])
+    path = tmp_path / "m.mcap"
+    rec.start(path)
+    for i in range(200):
+        rec.push(cid, T0 + i, (float(i), 0.0))
+    _wait(lambda: rec.status().durable >= 100)
+    # the disk "fills up": the recording's descriptor now points at /dev/full
+    fds = [
+        int(fd)
+        for fd in os.listdir("/proc/self/fd")
+        if os.path.realpath(f"/proc/self/fd/{fd}") == str(path.resolve())
+    ]
+    assert len(fds) == 1
+    full = os.open("/dev/full", os.O_WRONLY)
+    try:
+        os.dup2(full, fds[0])
+        _push_until_failed(rec, cid)
+    finally:
+        os.close(full)
+    status = rec.stop()
+    assert status.state == "failed" and "No space left on device" in status.error
+    # what reached the disk before the failure is still readable
+    assert len(logread.load_topic(path, "/x")["a"]) >= 100
+
+
+def test_start_stop_and_state_rules(tmp_path: Path) -> None:
+    rec = Recorder(RecorderConfig(directory=str(tmp_path / "rec")))
+    assert rec.status().state == "idle"
+    cid = rec.register_channel("/x", "t.X", ["a"])
+    assert rec.push(cid, T0, (1.0,)) is False  # not recording: refused, not counted
+    p1 = rec.start(tag="one")
+    assert p1.parent == tmp_path / "rec" and p1.name.endswith("-one.mcap")
+    with pytest.raises(OperationError, match="already recording"):
+        rec.start()
+    with pytest.raises(InitializationError, match="before start"):
+        rec.register_channel("/y", "t.Y", ["a"])
+    rec.push(cid, T0, (1.0,))
+    assert rec.stop().state == "stopped"
+    assert rec.stop().state == "stopped"  # stopping twice is harmless
+    p2 = rec.start(tag="two")
+    rec.push(cid, T0 + 1, (2.0,))
+    rec.stop()
+    assert p1 != p2 and p1.exists() and p2.exists()
+    assert [m.data["a"] for m in logread.iter_messages(p2, "/x")] == [2.0]
+    assert rec.status().dropped == 0
+
+
+def test_start_refuses_an_uncreatable_path(tmp_path: Path) -> None:
+    rec = Recorder()
+    rec.register_channel("/x", "t.X", ["a"])
+    (tmp_path / "file").write_text("not a directory")
+    with pytest.raises(InitializationError, match="cannot create"):
+        rec.start(tmp_path / "file" / "r.mcap")
+    assert rec.status().state == "failed"
+
+
+def test_naming_scheme(tmp_path: Path) -> None:
+    rec = Recorder(RecorderConfig(directory=str(tmp_path)))
+    when = datetime(2026, 12, 13, 17, 45, 0)
+    p = rec.make_path("step", now=when)
+    assert p == tmp_path / "20261213-174500-step.mcap"
+    p.write_bytes(b"")
+    assert rec.make_path("step", now=when) == tmp_path / "20261213-174500-step-1.mcap"
+    assert rec.make_path(None, now=when).name == "20261213-174500-run.mcap"
+    with pytest.raises(OperationError, match="tag"):
+        rec.make_path("../evil", now=when)
+
+
+def test_registration_errors() -> None:
+    rec = Recorder()
+    rec.register_channel("/x", "t.X", ["a"])
+    with pytest.raises(InitializationError, match="twice"):
+        rec.register_channel("/x", "t.X", ["a"])
+    with pytest.raises(InitializationError, match="type"):
+        rec.register_channel("/y", "t.Y", [Field("a", "float")])  # type: ignore[arg-type]
+    with pytest.raises(InitializationError, match="duplicate"):
+        rec.register_channel("/z", "t.Z", ["a", "a"])
+    with pytest.raises(InitializationError, match="field name"):
+        rec.register_channel("/w", "t.W", ["a b"])
+    with pytest.raises(InitializationError, match="no channel"):
+        Recorder().start("/tmp/never-created.mcap")
+
+
+def test_config_file_and_bounds() -> None:
+    cfg = load_recorder_config()
+    assert cfg.enabled and cfg.compression in ("zstd", "lz4", "none")
+    doc = load_toml(CONFIG_DIR / "recorder.toml")
+    assert from_table(RecorderConfig, doc["recorder"], "recorder.toml") == cfg
+    with pytest.raises(ConfigError, match="compression"):
+        from_table(RecorderConfig, {"compression": "gzip"}, "t")
+    with pytest.raises(ConfigError, match="queue_capacity"):
+        from_table(RecorderConfig, {"queue_capacity": 1}, "t")
+    with pytest.raises(ConfigError, match=r"\.mcap"):
+        from_table(RecorderConfig, {"file_name": "x.log"}, "t")
+    with pytest.raises(ConfigError, match="unknown"):
+        from_table(RecorderConfig, {"chunk": 1}, "t")
+
+
+@pytest.mark.parametrize("compression", ["zstd", "lz4", "none"])
+def test_every_compression_round_trips(tmp_path: Path, compression: str) -> None:
+    rec = Recorder(RecorderConfig(compression=compression, chunk_size=1024))
+    cid = rec.register_channel("/x", "t.X", ["a"])
+    path = tmp_path / f"{compression}.mcap"
+    rec.start(path)
+    for i in range(300):
+        rec.push(cid, T0 + i, (float(i),))
+    rec.stop()
+    assert list(logread.load_topic(path, "/x")["a"]) == [float(i) for i in range(300)]

@@ -168,8 +168,10 @@ def test_full_queue_counts_every_drop(tmp_path: Path) -> None:
     rec.start(path)
     pushed = accepted = 0
     for i in range(5000):
-        ok = rec.push(a, T0 + i, (float(i), 0.0)) if i % 2 else rec.push_frame(
-            f, T0 + i, 0x10, False, False, False, 2, b"\x00\x01"
+        ok = (
+            rec.push(a, T0 + i, (float(i), 0.0))
+            if i % 2
+            else rec.push_frame(f, T0 + i, 0x10, False, False, False, 2, b"\x00\x01")
         )
         pushed += 1
         accepted += ok

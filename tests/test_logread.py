@@ -1,0 +1,124 @@
+"""Reading recordings back, complete and cut off at any byte."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import pytest
+
+from rig import logread
+from rig.errors import LogFormatError
+from rig.recorder import SUMMARY_METADATA, Field, Recorder, RecorderConfig
+
+T0 = 1_700_000_000_000_000_000
+
+
+def _small_recording(path: Path, n: int = 400) -> list[tuple[int, float]]:
+    rec = Recorder(RecorderConfig(chunk_size=1024))
+    cid = rec.register_channel("/a", "t.A", [Field("i", "integer"), "x"])
+    fid = rec.register_frame_channel("/can/rx")
+    tid = rec.register_transition_channel()
+    flt = rec.register_fault_channel()
+    rec.start(path)
+    sent = []
+    for i in range(n):
+        rec.push(cid, T0 + i * 1_000_000, (i, i * 0.25))
+        rec.push_frame(
+            fid, T0 + i * 1_000_000, 0x100 + i % 8, False, False, False, 1, bytes([i % 256])
+        )
+        sent.append((T0 + i * 1_000_000, i * 0.25))
+    rec.push(tid, T0 + 5, ("READY", "RUNNING", "enable"))
+    rec.push(flt, T0 + 6, ("E2E", "counter jump"))
+    rec.push(tid, T0 + 7, ("RUNNING", "FAULT", "E2E"))
+    assert rec.stop().state == "stopped"
+    return sent
+
+
+def test_info_of_a_complete_recording(tmp_path: Path) -> None:
+    path = tmp_path / "c.mcap"
+    _small_recording(path)
+    info = logread.read_info(path)
+    assert info.complete and info.truncated_reason == ""
+    by_topic = {c.topic: c for c in info.channels}
+    assert by_topic["/a"].count == 400 and by_topic["/can/rx"].count == 400
+    assert by_topic["/a"].fields == ("i", "x")
+    assert by_topic["/a"].first_ns == T0 and by_topic["/a"].last_ns == T0 + 399_000_000
+    assert by_topic["/can/rx"].is_frame_channel
+    assert by_topic["/can/rx"].metadata == {"bus": "can0", "direction": "rx"}
+    assert info.duration_s == pytest.approx(0.399)
+    assert info.drops == 0 and info.invalid == 0 and "summary" in info.drops_source
+    assert [(m.data["from_state"], m.data["to_state"]) for m in info.transitions] == [
+        ("READY", "RUNNING"),
+        ("RUNNING", "FAULT"),
+    ]
+    assert [m.data["code"] for m in info.faults] == ["E2E"]
+
+
+def test_every_cut_reads_a_prefix(tmp_path: Path) -> None:
+    full = tmp_path / "full.mcap"
+    sent = _small_recording(full)
+    data = full.read_bytes()
+    cut_path = tmp_path / "cut.mcap"
+    previous = -1
+    cuts = sorted({*range(8, len(data), max(1, len(data) // 150)), len(data) - 1})
+    for cut in cuts:
+        cut_path.write_bytes(data[:cut])
+        info = logread.read_info(cut_path)
+        assert not info.complete and info.truncated_reason, cut
+        try:
+            arr = logread.load_topic(cut_path, "/a")
+        except LogFormatError:
+            assert previous <= 0, f"channel vanished at cut {cut}"
+            continue
+        got = len(arr["t_ns"])
+        assert list(zip(arr["t_ns"].tolist(), arr["x"].tolist(), strict=True)) == sent[:got]
+        assert got >= previous  # a longer file never holds fewer messages
+        previous = got
+    assert previous == len(sent)  # the last cut only loses the closing magic
+
+
+def test_drops_of_a_recording_that_did_not_stop_cleanly(tmp_path: Path) -> None:
+    rec = Recorder(RecorderConfig(queue_capacity=16, status_interval_s=0.01, flush_interval_s=0.02))
+    cid = rec.register_channel("/a", "t.A", ["x"])
+    path = tmp_path / "d.mcap"
+    rec.start(path)
+    for i in range(3000):
+        rec.push(cid, T0 + i, (float(i),))
+    time.sleep(0.15)  # status messages with the drop count land in closed chunks
+    final = rec.stop()
+    assert final.dropped > 0
+    data = path.read_bytes()
+    at = data.index(SUMMARY_METADATA.encode())
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: at - 13])  # before the summary record: as if killed there
+    info = logread.read_info(cut)
+    assert not info.complete
+    assert info.drops == final.dropped  # every drop happened before the last status
+    assert "status" in info.drops_source
+
+
+def test_iter_messages_all_topics_in_file_order(tmp_path: Path) -> None:
+    path = tmp_path / "o.mcap"
+    _small_recording(path, n=3)
+    topics = [m.topic for m in logread.iter_messages(path)]
+    assert topics[:6] == ["/a", "/can/rx"] * 3
+
+
+def test_errors_name_the_problem(tmp_path: Path) -> None:
+    path = tmp_path / "e.mcap"
+    _small_recording(path, n=2)
+    with pytest.raises(LogFormatError, match=r"no topic '/nope'.*topics are"):
+        list(logread.iter_messages(path, "/nope"))
+    with pytest.raises(LogFormatError, match="no topic"):
+        logread.load_topic(path, "/nope")
+    with pytest.raises(LogFormatError, match="not a CAN frame channel"):
+        list(logread.iter_frames(path, "/a"))
+    with pytest.raises(LogFormatError, match="no attachment"):
+        logread.read_attachment(path, "rig.dbc")
+    bad = tmp_path / "bad.mcap"
+    bad.write_text("hello, not mcap")
+    with pytest.raises(LogFormatError, match="not an MCAP file"):
+        logread.read_info(bad)
+    with pytest.raises(LogFormatError, match="cannot open"):
+        logread.read_info(tmp_path / "missing.mcap")

@@ -1,0 +1,271 @@
+"""CAN frames over zenoh: a python-can interface plugin.
+
+``can.Bus(interface="zenoh", channel="rig0", listen=[...], connect=[...])`` (entry point
+``can.interface: zenoh = drivers.zenoh_can:ZenohBus`` in pyproject.toml) gives a bus that
+carries the same frames as kernel CAN between processes on one machine or several, so the
+same driver code (drivers/can_rig.py, drivers/can_plant.py) serves both transports.
+
+Key expressions: every frame is published on ``rig/can/<channel>/<id>``, ``<id>`` the
+arbitration id in upper-case hex (3 digits for 11-bit ids, 8 for 29-bit ids, e.g.
+``rig/can/rig0/100``); error frames on ``rig/can/<channel>/err``. A bus subscribes to
+``rig/can/<channel>/**``.
+
+Payload (little-endian, no JSON): ``<Q d I B B`` = sender id (random 64-bit per bus),
+timestamp [s, wall clock ``time.time()`` at the sender], arbitration id, flags (bit 0
+extended id, 1 remote, 2 error frame, 3 FD, 4 bit-rate switch, 5 error-state
+indicator), DLC in bytes; then the data bytes. 22 bytes of header.
+
+Semantics: a bus does not receive its own frames (the sender id is compared), received
+frames are put in a bounded queue (the oldest frame is dropped when it is full, and
+counted in ``rx_overflows``) read by ``recv(timeout)``; the receive timestamp of a frame
+is the sender's timestamp (the instant it went on the "bus"). ``can_filters`` are applied
+in the zenoh callback before queueing, so unwanted frames never fill the queue.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import queue
+import struct
+import time
+from collections.abc import Sequence
+from typing import Any
+
+import can
+import zenoh
+
+from drivers.zenoh_session import ZenohSessionConfig, open_session
+from rig.errors import RigError
+
+KEY_PREFIX = "rig/can"
+HEADER = struct.Struct("<QdIBB")
+F_EXTENDED = 0x01
+F_REMOTE = 0x02
+F_ERROR = 0x04
+F_FD = 0x08
+F_BRS = 0x10
+F_ESI = 0x20
+
+
+def frame_key(channel: str, arbitration_id: int, extended: bool, error: bool = False) -> str:
+    """The key expression a frame is published on."""
+    if error:
+        return f"{KEY_PREFIX}/{channel}/err"
+    return (
+        f"{KEY_PREFIX}/{channel}/{arbitration_id:08X}"
+        if extended
+        else (f"{KEY_PREFIX}/{channel}/{arbitration_id:03X}")
+    )
+
+
+def pack_frame(sender: int, msg: can.Message) -> bytes:
+    """The zenoh payload of ``msg`` (see the module docstring)."""
+    flags = (
+        (F_EXTENDED if msg.is_extended_id else 0)
+        | (F_REMOTE if msg.is_remote_frame else 0)
+        | (F_ERROR if msg.is_error_frame else 0)
+        | (F_FD if msg.is_fd else 0)
+        | (F_BRS if msg.bitrate_switch else 0)
+        | (F_ESI if msg.error_state_indicator else 0)
+    )
+    stamp = msg.timestamp if msg.timestamp else time.time()
+    return HEADER.pack(sender, stamp, msg.arbitration_id, flags, msg.dlc) + bytes(msg.data)
+
+
+def unpack_frame(payload: bytes, channel: str) -> tuple[int, can.Message]:
+    """(sender id, message) from a zenoh payload; ValueError if malformed."""
+    if len(payload) < HEADER.size:
+        raise ValueError(f"zenoh CAN payload of {len(payload)} bytes is too short")
+    sender, stamp, arb, flags, dlc = HEADER.unpack_from(payload)
+    data = payload[HEADER.size :]
+    if len(data) != dlc and not flags & F_REMOTE:
+        raise ValueError(f"zenoh CAN payload: DLC {dlc} but {len(data)} data bytes")
+    msg = can.Message(
+        timestamp=stamp,
+        arbitration_id=arb,
+        is_extended_id=bool(flags & F_EXTENDED),
+        is_remote_frame=bool(flags & F_REMOTE),
+        is_error_frame=bool(flags & F_ERROR),
+        is_fd=bool(flags & F_FD),
+        bitrate_switch=bool(flags & F_BRS),
+        error_state_indicator=bool(flags & F_ESI),
+        dlc=dlc,
+        data=data,
+        channel=channel,
+        is_rx=True,
+        check=False,
+    )
+    return sender, msg
+
+
+def _as_tuple(value: object, name: str) -> tuple[str, ...]:
+    if value is None:
+        return ()
+    if isinstance(value, str):
+        return tuple(v.strip() for v in value.split(",") if v.strip())
+    if isinstance(value, Sequence):
+        return tuple(str(v) for v in value)
+    raise can.CanInitializationError(f"zenoh bus: {name} must be a list of endpoints")
+
+
+class ZenohBus(can.BusABC):  # type: ignore[misc]
+    """A CAN bus whose frames travel over zenoh (see the module docstring).
+
+    channel: the bus name in the key expressions (default "rig0").
+    session: an open zenoh session to use (not closed by :meth:`shutdown`); otherwise
+    a session is opened from ``zenoh_config`` (a :class:`ZenohSessionConfig`) or from
+    the keyword arguments ``mode``, ``listen``, ``connect``, ``multicast_scouting``,
+    ``gossip_scouting``, and closed by :meth:`shutdown`.
+    fd: announce CAN FD (``protocol``); frames keep their own FD flag either way.
+    rx_queue_size: bound of the receive queue [frames].
+    """
+
+    def __init__(
+        self,
+        channel: Any = "rig0",
+        can_filters: Any = None,
+        *,
+        session: Any = None,
+        zenoh_config: ZenohSessionConfig | None = None,
+        fd: bool = False,
+        rx_queue_size: int = 4096,
+        mode: str = "peer",
+        listen: Any = None,
+        connect: Any = None,
+        multicast_scouting: bool = False,
+        gossip_scouting: bool = False,
+        **kwargs: object,
+    ) -> None:
+        self.channel = str(channel or "rig0")
+        if "/" in self.channel or "*" in self.channel:
+            raise can.CanInitializationError(
+                f"zenoh bus: channel {self.channel!r} must not contain '/' or '*'"
+            )
+        if rx_queue_size < 1:
+            raise can.CanInitializationError("zenoh bus: rx_queue_size must be >= 1")
+        self.channel_info = f"zenoh {KEY_PREFIX}/{self.channel}"
+        self._can_protocol = can.CanProtocol.CAN_FD if fd else can.CanProtocol.CAN_20
+        self._sender = int.from_bytes(os.urandom(8), "little")
+        self._queue: queue.Queue[can.Message] = queue.Queue(maxsize=rx_queue_size)
+        self._publishers: dict[str, Any] = {}
+        self._flt: tuple[tuple[int, int, bool | None], ...] | None = None
+        self.rx_overflows = 0
+        """Frames dropped because the receive queue was full."""
+        self.rx_malformed = 0
+        """Payloads on the channel's keys that were not valid frames."""
+        self._owns_session = session is None
+        if session is None:
+            if zenoh_config is None:
+                try:
+                    zenoh_config = ZenohSessionConfig(
+                        mode=mode,
+                        listen=_as_tuple(listen, "listen"),
+                        connect=_as_tuple(connect, "connect"),
+                        multicast_scouting=bool(multicast_scouting),
+                        gossip_scouting=bool(gossip_scouting),
+                    )
+                except RigError as exc:
+                    raise can.CanInitializationError(str(exc)) from exc
+            try:
+                session = open_session(zenoh_config)
+            except RigError as exc:
+                raise can.CanInitializationError(str(exc)) from exc
+        self._session = session
+        try:
+            self._subscriber = session.declare_subscriber(
+                f"{KEY_PREFIX}/{self.channel}/**", self._on_sample
+            )
+        except Exception as exc:
+            if self._owns_session:
+                session.close()
+            raise can.CanInitializationError(f"zenoh bus: cannot subscribe: {exc}") from exc
+        super().__init__(channel=self.channel, can_filters=can_filters, **kwargs)
+
+    # -- receive -------------------------------------------------------------------------
+
+    def _on_sample(self, sample: Any) -> None:
+        """zenoh callback (its own thread): filter and queue one frame. Never raises."""
+        try:
+            sender, msg = unpack_frame(sample.payload.to_bytes(), self.channel)
+        except (ValueError, struct.error):
+            self.rx_malformed += 1
+            return
+        if sender == self._sender:
+            return
+        flt = self._flt
+        if flt is not None and not msg.is_error_frame:
+            arb, ext = msg.arbitration_id, msg.is_extended_id
+            for can_id, mask, f_ext in flt:
+                if (f_ext is None or f_ext == ext) and (can_id ^ arb) & mask == 0:
+                    break
+            else:
+                return
+        try:
+            self._queue.put_nowait(msg)
+        except queue.Full:
+            self.rx_overflows += 1
+            with contextlib.suppress(queue.Empty):
+                self._queue.get_nowait()
+            with contextlib.suppress(queue.Full):
+                self._queue.put_nowait(msg)
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        try:
+            if timeout is not None and timeout <= 0:
+                return self._queue.get_nowait(), True
+            return self._queue.get(timeout=timeout), True
+        except queue.Empty:
+            return None, True
+
+    def _apply_filters(self, filters: Any) -> None:
+        """Filters act in the zenoh callback (error frames always pass, as on SocketCAN)."""
+        if not filters:
+            self._flt = None
+            return
+        self._flt = tuple(
+            (int(f["can_id"]), int(f["can_mask"]), f.get("extended")) for f in filters
+        )
+
+    # -- transmit ------------------------------------------------------------------------
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        """Publish ``msg``; a zenoh failure raises ``can.CanOperationError``."""
+        if self._is_shutdown:
+            raise can.CanOperationError("zenoh bus is shut down")
+        key = frame_key(self.channel, msg.arbitration_id, msg.is_extended_id, msg.is_error_frame)
+        pub = self._publishers.get(key)
+        try:
+            if pub is None:
+                pub = self._session.declare_publisher(
+                    key,
+                    congestion_control=zenoh.CongestionControl.DROP,
+                    priority=zenoh.Priority.DATA_HIGH,
+                    express=True,
+                )
+                self._publishers[key] = pub
+            pub.put(pack_frame(self._sender, msg))
+        except Exception as exc:  # zenoh.ZError
+            raise can.CanOperationError(f"zenoh bus: put on {key} failed: {exc}") from exc
+
+    def flush_tx_buffer(self) -> None:
+        """Nothing is buffered on the transmit side (express publishers)."""
+
+    def shutdown(self) -> None:
+        """Undeclare everything and close the session if this bus opened it."""
+        if self._is_shutdown:
+            return
+        super().shutdown()
+        for pub in self._publishers.values():
+            with contextlib.suppress(Exception):
+                pub.undeclare()
+        self._publishers.clear()
+        with contextlib.suppress(Exception):
+            self._subscriber.undeclare()
+        if self._owns_session:
+            with contextlib.suppress(Exception):
+                self._session.close()
+
+    @staticmethod
+    def _detect_available_configs() -> list[dict[str, Any]]:
+        return [{"interface": "zenoh", "channel": "rig0"}]

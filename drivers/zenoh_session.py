@@ -1,0 +1,97 @@
+"""Opening a configured zenoh session (shared by the CAN transport and the operator interface).
+
+Defaults follow /work/shared/facts.md for one machine: peer mode, multicast scouting off,
+explicit ``tcp/127.0.0.1`` listen/connect endpoints. Peers do not relay for each other:
+either every pair of peers is connected explicitly, or gossip scouting is switched on.
+
+A session that has declared a callback subscriber must be closed (``session.close()``),
+or the process hangs at exit; :func:`open_session` returns a plain session, and
+:func:`closing_session` is a context manager that always closes it.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+from collections.abc import Iterator
+from dataclasses import dataclass
+from typing import Any
+
+import zenoh
+
+from rig.config import bounded
+from rig.errors import ConfigError, InitializationError
+
+
+@dataclass(frozen=True, slots=True)
+class ZenohSessionConfig:
+    """How a process joins the zenoh network.
+
+    mode: "peer" (direct links, no router) or "client" (through a router).
+    listen / connect: zenoh endpoints, e.g. "tcp/127.0.0.1:7460".
+    multicast_scouting: discover peers by UDP multicast (off on a shared machine).
+    gossip_scouting: let peers tell each other about further peers (relaying discovery).
+    """
+
+    mode: str = bounded(choices=("peer", "client"), default="peer")
+    listen: tuple[str, ...] = bounded(default=())
+    connect: tuple[str, ...] = bounded(default=())
+    multicast_scouting: bool = bounded(default=False)
+    gossip_scouting: bool = bounded(default=False)
+
+    def __post_init__(self) -> None:
+        for ep in (*self.listen, *self.connect):
+            proto, sep, addr = ep.partition("/")
+            if not sep or not proto or not addr:
+                raise ConfigError(
+                    f"zenoh endpoint {ep!r} is not of the form <protocol>/<address>, "
+                    "e.g. 'tcp/127.0.0.1:7460'"
+                )
+        if self.mode == "client" and not self.connect:
+            raise ConfigError("zenoh mode 'client' needs at least one 'connect' endpoint")
+
+    def mirrored(self) -> ZenohSessionConfig:
+        """The configuration of the other side of a two-peer link: it connects to
+        what this side listens on (and listens nowhere)."""
+        return ZenohSessionConfig(
+            mode=self.mode,
+            listen=(),
+            connect=self.listen + self.connect if self.mode == "peer" else self.connect,
+            multicast_scouting=self.multicast_scouting,
+            gossip_scouting=self.gossip_scouting,
+        )
+
+
+def make_config(cfg: ZenohSessionConfig) -> Any:
+    """A ``zenoh.Config`` for ``cfg``."""
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps(cfg.mode))
+    conf.insert_json5("scouting/multicast/enabled", json.dumps(cfg.multicast_scouting))
+    conf.insert_json5("scouting/gossip/enabled", json.dumps(cfg.gossip_scouting))
+    conf.insert_json5("listen/endpoints", json.dumps(list(cfg.listen)))
+    conf.insert_json5("connect/endpoints", json.dumps(list(cfg.connect)))
+    return conf
+
+
+def open_session(cfg: ZenohSessionConfig) -> Any:
+    """Open a zenoh session; failure (e.g. a listen port in use) is an InitializationError.
+
+    The caller must call ``close()`` on it (see the module docstring).
+    """
+    try:
+        return zenoh.open(make_config(cfg))
+    except Exception as exc:  # zenoh.ZError and config errors
+        raise InitializationError(
+            f"cannot open zenoh session (mode {cfg.mode}, listen {list(cfg.listen)}, "
+            f"connect {list(cfg.connect)}): {exc}"
+        ) from exc
+
+
+@contextlib.contextmanager
+def closing_session(cfg: ZenohSessionConfig) -> Iterator[Any]:
+    """``with closing_session(cfg) as session:`` -- closed on every exit path."""
+    session = open_session(cfg)
+    try:
+        yield session
+    finally:
+        session.close()

@@ -96,6 +96,7 @@ class LoopStats:
         "_update",
         "_write",
         "cycles",
+        "last_skipped",
         "overrun_window",
         "overruns_total",
         "period_nominal_s",
@@ -135,6 +136,8 @@ class LoopStats:
         """Overruns among the last ``overrun_window`` cycles (kept current per cycle)."""
         self.window_skipped = 0
         """Skipped deadlines among the last ``overrun_window`` cycles."""
+        self.last_skipped = 0
+        """Deadlines skipped after the most recent cycle (0 = it did not overrun)."""
 
     def reset(self) -> None:
         """Forget every sample (call from the loop thread, or while the loop is stopped)."""
@@ -150,7 +153,7 @@ class LoopStats:
             np.frombuffer(buf, dtype=np.int64)[:] = 0
         self._i = self._j = 0
         self.cycles = self.overruns_total = self.skipped_total = 0
-        self.window_overruns = self.window_skipped = 0
+        self.window_overruns = self.window_skipped = self.last_skipped = 0
 
     def record(
         self,
@@ -186,6 +189,7 @@ class LoopStats:
         self._j = 0 if j == self.overrun_window else j
         self.overruns_total += over
         self.skipped_total += skipped
+        self.last_skipped = skipped
         # The count goes last: a reader that sees it sees the samples before it.
         self.cycles += 1
 

@@ -206,6 +206,10 @@ def set_affinity(cpus: tuple[int, ...]) -> RtResult:
     allowed = sorted(os.sched_getaffinity(0))
     try:
         os.sched_setaffinity(0, wanted)
+    except (ValueError, OverflowError) as exc:
+        return RtResult(
+            key, False, f"affinity to CPUs {wanted} refused: {exc} (allowed: {allowed})"
+        )
     except OSError as exc:
         code = exc.errno or 0
         missing = sorted(set(wanted) - set(allowed))

@@ -120,6 +120,14 @@ class RecorderConfig:
     """Period of the recorder status messages in the file."""
     fsync: bool = bounded(default=False)
     """fsync after every chunk (survives power loss, not only a process kill)."""
+    writer_batch: int = bounded(ge=1, le=100_000, default=16)
+    """Messages the writer encodes before it gives the GIL away for ``writer_yield_s``."""
+    writer_yield_s: float = bounded(ge=0.0, le=0.01, unit="s", default=5e-5)
+    """Sleep between batches while the queue is not empty (0: no yield)."""
+    message_index: bool = bounded(default=False)
+    """Write MCAP message indexes (per-message offsets after each chunk). Off: a chunk
+    close costs the writer less (and stalls a waiting control loop less); readers
+    still find every message through the chunk indexes."""
 
     def __post_init__(self) -> None:
         if not self.file_name.endswith(".mcap") or "/" in self.file_name:
@@ -680,7 +688,9 @@ class _McapFile:
             stream,
             chunk_size=2**62,  # chunks are closed by _close_chunk, never by the library
             compression=_COMPRESSION[cfg.compression],
-            index_types=IndexType.ALL,
+            index_types=IndexType.ALL
+            if cfg.message_index
+            else IndexType.CHUNK | IndexType.ATTACHMENT | IndexType.METADATA,
         )
         self.mcap_ids: list[int] = [0]
         self.encoders = list(rec._encoders)
@@ -796,10 +806,13 @@ class _McapFile:
         n_channels = len(mcap_ids)
         chunk_size = cfg.chunk_size
         monotonic = time.monotonic
+        batch_max = cfg.writer_batch
+        yield_s = cfg.writer_yield_s
+        sleep = time.sleep
         last_flush = last_status = monotonic()
         while True:
             batch = 0
-            while queue and batch < 1024:
+            while queue and batch < batch_max:
                 cid, t_ns, values = popleft()
                 batch += 1
                 try:
@@ -830,7 +843,11 @@ class _McapFile:
             if not queue:
                 if rec._stop_requested:
                     return
-                time.sleep(cfg.poll_interval_s)
+                sleep(cfg.poll_interval_s)
+            elif yield_s:
+                # Give the GIL away: a control loop waking now would otherwise wait up to
+                # sys.getswitchinterval() (5 ms by default) for this thread to let go.
+                sleep(yield_s)
 
     def close(self) -> None:
         rec = self.rec

@@ -92,6 +92,10 @@ def test_record_channel_round_trip(tmp_path: Path) -> None:
             "mode": "string",
         }
         assert doc["properties"]["y_f"]["description"] == "front lateral displacement [m]"
+        # the mcap library's indexed reader (what viewers use) finds every message
+        # through the chunk indexes, without message indexes
+        seen = [m.log_time for _, _, m in reader.iter_messages(topics=["/control/laser"])]
+        assert seen == [t for t, _ in sent]
     arrays = logread.load_topic(path, "/control/laser")
     assert arrays["t_ns"].dtype.kind == "i" and arrays["n"].dtype.kind == "i"
     assert arrays["sat"].dtype == bool and arrays["y_f"].dtype.kind == "f"

@@ -219,13 +219,22 @@ class SafetyMachine:
         """Cycles from enable (limit 0) to the full limit."""
         self.ramp_down_cycles = max(1, round(config.quickstop_ramp_s / period_s))
         """Cycles a quickstop from the full limit takes to reach 0."""
-        self.data = SafetyData()
+        self._data = SafetyData()
         self._last: SafetyOutput | None = None
+
+    @property
+    def data(self) -> SafetyData:
+        """The machine's memory after the last step (assign to restore a recorded one)."""
+        return self._data
+
+    @data.setter
+    def data(self, value: SafetyData) -> None:
+        self._data = value
+        self._last = None
 
     def reset_machine(self, data: SafetyData | None = None) -> None:
         """Start over from ``data`` (default: DISABLED), e.g. for replay."""
         self.data = data if data is not None else SafetyData()
-        self._last = None
 
     # -- watchdogs ---------------------------------------------------------------
 
@@ -306,7 +315,7 @@ class SafetyMachine:
         READY when healthy, the ramps, QUICKSTOP to DISABLED at zero). At most one
         transition per cycle.
         """
-        d = self.data
+        d = self._data
         state = d.state
         out_now = self._out_of_range(inputs)
         range_count = d.range_count + 1 if out_now else 0
@@ -320,6 +329,7 @@ class SafetyMachine:
             and d.ramp_k == self.ramp_up_cycles
             and range_count == d.range_count
             and self._last is not None
+            and self._last.state is State.RUNNING
             and self._last.transition is None
             and self._last.request_result is None
         ):
@@ -388,7 +398,7 @@ class SafetyMachine:
             fault=fault,
             limit_fraction=fraction,
         )
-        self.data = data
+        self._data = data
         output = SafetyOutput(
             state=new_state,
             torque_limit_Nm=fraction * self.torque_limit_Nm,

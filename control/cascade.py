@@ -86,7 +86,7 @@ class ControllerParams:
     Kd_psi: float = bounded(ge=0.0, lt=1e4, unit="N m s/rad")
     T_f: float = bounded(ge=0.0, le=1.0, unit="s")
     psi_ref_max: float = bounded(gt=0.0, le=0.2, unit="rad")
-    tau_max: float = bounded(gt=0.0, le=100.0, unit="N m")
+    tau_max: float = bounded(gt=0.0, le=20.0, unit="N m")  # CAN frame range (config/rig.dbc)
     f_s: float = bounded(ge=10.0, le=100_000.0, unit="Hz")
     anti_windup: bool = bounded(default=True)
 

@@ -352,16 +352,20 @@ class StepResponse:
 
 
 def step_response(ss: StateSpaceFn, p: ControllerParams, v_R: float, step_y: float = 0.002,
-                  duration: float = 1.0, t_step: float = 0.0) -> StepResponse:
+                  duration: float = 1.0, t_step: float = 0.01) -> StepResponse:
     """Response to a lateral reference step of ``step_y`` [m] at ``t_step`` [s].
 
     Uses control.cascade.step (saturation, anti-windup and all) on the exact ZOH
-    discretisation of the linear plant at v_R [m/s]; the controller is enabled from
-    the first sample with the full torque limit p.tau_max.
+    discretisation of the linear plant at v_R [m/s]. The controller is enabled from
+    the first sample with the full torque limit p.tau_max, with the plant at rest and
+    y_ref = 0 until t_step (so the bumpless enable does not absorb the step); the run
+    lasts ``duration`` [s] after the step. Times in the result start at 0 = first sample.
     """
+    if t_step <= 0.0:
+        raise ValueError(f"t_step must follow the enable, got {t_step} s")
     A, B = ss(v_R)
     Ad, Bd = discretise_zoh(A, B, p.Ts)
-    n = round(duration / p.Ts) + 1
+    n = round((t_step + duration) / p.Ts) + 1
     x = np.zeros(N_STATES)
     s: CascadeState = RESET_STATE
     out = np.zeros((n, 8))
@@ -376,7 +380,7 @@ def step_response(ss: StateSpaceFn, p: ControllerParams, v_R: float, step_y: flo
         out[k] = (t, r, x[0], x[1], x[2], x[3], u[0], u[1])
         x = Ad @ x + Bd @ u
     t_arr = out[:, 0]
-    after = t_arr >= t_step
+    after = t_arr >= t_step - 1e-12
     band = 0.05 * abs(step_y)
     err = np.maximum(np.abs(out[:, 2] - step_y), np.abs(out[:, 3] - step_y))
     outside = np.nonzero(after & (err > band))[0]
@@ -469,35 +473,67 @@ def worst_decay_rate(mats: Sequence[tuple[FloatArray, FloatArray]], p: Controlle
     return worst
 
 
-def tune(ss: StateSpaceFn, start: ControllerParams, v_R: Sequence[float],
-         starts: Sequence[Sequence[float]] = (), maxiter: int = 600) -> tuple[ControllerParams,
-                                                                             float]:
-    """Choose Kp_y, Ki_y, Kp_psi, Kd_psi minimising :func:`worst_decay_rate` over v_R.
+def step_itae(ss: StateSpaceFn, p: ControllerParams, speeds: Sequence[float] = MARGIN_SPEEDS,
+              step_y: float = 0.002, duration: float = 1.0) -> float:
+    """Sum over ``speeds`` of the ITAE of the 2 mm step: integral of t |e|/step dt [s^2].
 
-    Nelder-Mead on the logarithms of the four gains, from ``start``'s gains and from each
-    extra start point (Kp_y, Ki_y, Kp_psi, Kd_psi); T_f, the limits and f_s stay as in
-    ``start``. Returns the best parameters and their worst decay rate [1/s]. This is how
-    config/control.toml was designed (see docs/control-design.md); it is not run at
-    start-up.
+    e is the worse of the two bridges' tracking errors, from :func:`step_response`
+    (saturating controller, ZOH linear plant).
+    """
+    total = 0.0
+    for v in speeds:
+        r = step_response(ss, p, float(v), step_y, duration)
+        e = np.maximum(np.abs(r.y_f - step_y), np.abs(r.y_r - step_y)) / abs(step_y)
+        total += float(np.sum(r.t * e) * p.Ts)
+    return total
+
+
+def tune(ss: StateSpaceFn, start: ControllerParams, v_R: Sequence[float],
+         starts: Sequence[Sequence[float]] = (), maxiter: int = 300,
+         min_decay: float = 1.0, min_pm_deg: float = 35.0,
+         min_gm_db: float = 9.0) -> tuple[ControllerParams, float]:
+    """Choose Kp_y, Ki_y, Kp_psi, Kd_psi: the fastest 2 mm steps that stay robustly stable.
+
+    Minimises :func:`step_itae` at 2 and 6 m/s (Figures 8 and 9) subject to every
+    closed loop on the v_R grid decaying at least at ``min_decay`` [1/s] in every
+    :data:`ROBUST_CASES` case (torque gain x0.5 and x2, one sample of delay), with a
+    penalty where the phase margin at 2 or 6 m/s falls below ``min_pm_deg`` [deg] or
+    the upper gain margin below ``min_gm_db`` [dB] (loop broken at tau_f), by
+    Nelder-Mead on the logarithms of the four gains from ``start``'s gains and from
+    each extra start point (Kp_y, Ki_y, Kp_psi, Kd_psi). T_f, the limits and f_s stay as
+    in ``start``. Returns the best parameters and their ITAE [s^2]. This is how
+    config/control.toml was designed (docs/control-design.md); it is not run at start-up.
     """
     from scipy.optimize import minimize
 
     mats = [discretise_zoh(*ss(float(v)), start.Ts) for v in v_R]
 
-    def cost(x: FloatArray) -> float:
+    def params(x: FloatArray) -> ControllerParams:
         g = np.exp(x)
-        p = start.replace(Kp_y=float(g[0]), Ki_y=float(g[1]), Kp_psi=float(g[2]),
-                          Kd_psi=float(g[3]))
-        return worst_decay_rate(mats, p)
+        return start.replace(Kp_y=float(g[0]), Ki_y=float(g[1]), Kp_psi=float(g[2]),
+                             Kd_psi=float(g[3]))
+
+    margin_mats = [discretise_zoh(*ss(float(v)), start.Ts) for v in MARGIN_SPEEDS]
+
+    def cost(x: FloatArray) -> float:
+        p = params(x)
+        worst = worst_decay_rate(mats, p)
+        if worst > -min_decay:
+            return 1e3 + 100.0 * (worst + min_decay)
+        penalty = 0.0
+        for Ad, Bd in margin_mats:
+            m = loop_margins(Ad, Bd, p, 0, 0, n=1000)
+            penalty += max(0.0, min_pm_deg - m.pm_deg) / 10.0
+            penalty += max(0.0, min_gm_db - m.gm_upper_db) / 3.0
+        return step_itae(ss, p) + penalty
 
     points = [(start.Kp_y, start.Ki_y, start.Kp_psi, max(start.Kd_psi, 1e-6)), *starts]
     best_x, best_f = None, np.inf
     for pt in points:
         res = minimize(cost, np.log(np.asarray(pt, dtype=float)), method="Nelder-Mead",
-                       options={"maxiter": maxiter, "xatol": 1e-3, "fatol": 1e-3})
+                       options={"maxiter": maxiter, "xatol": 1e-2, "fatol": 1e-4})
         if res.fun < best_f:
             best_x, best_f = res.x, float(res.fun)
-    assert best_x is not None
-    g = np.exp(best_x)
-    return start.replace(Kp_y=float(g[0]), Ki_y=float(g[1]), Kp_psi=float(g[2]),
-                         Kd_psi=float(g[3])), best_f
+    if best_x is None:
+        raise ValueError("no start point")
+    return params(best_x), best_f

@@ -199,7 +199,7 @@ def test_quickstop_from_full_limit_ramps_down_then_disabled() -> None:
     assert out.state == State.QUICKSTOP and out.controller_active
     assert out.transition is not None and out.transition.from_state == State.RUNNING
     limits = [out.torque_limit_Nm]
-    states = [out.state]
+    states: list[State] = [out.state]
     for _ in range(5):
         out = m.step(OK)
         limits.append(out.torque_limit_Nm)

@@ -1,9 +1,9 @@
 """The fixed-rate loop, in short real runs: counts, order, skip logic, stop, gc.
 
-The loop owns the real monotonic clock, so these tests run it for real at 500 Hz for
-a fraction of a second. They assert on counts and on the deadline arithmetic (t is an
-exact multiple of the period), never on timing precision: an unplanned overrun on a
-busy machine is accounted for, not assumed away.
+The loop owns the real monotonic clock, so these tests run it for real at 500 Hz
+(100 Hz for the stall tests) for a fraction of a second. They assert on counts and on
+the deadline arithmetic (t is an exact multiple of the period), never on timing
+precision: an unplanned overrun on a busy machine is accounted for, not assumed away.
 """
 
 from __future__ import annotations
@@ -28,7 +28,8 @@ CFG = LoopConfig(rate_hz=RATE, spin_s=150e-6, stats_window=1000, overrun_window=
 class Recorder:
     """A cycle that records its calls; optionally stalls in update at given cycles."""
 
-    def __init__(self, stall: dict[int, float] | None = None) -> None:
+    def __init__(self, stall: dict[int, float] | None = None, period: float = PERIOD) -> None:
+        self.period = period
         self.calls: list[tuple[str, float, float]] = []
         self.ts: list[float] = []
         self.dts: list[float] = []
@@ -47,7 +48,7 @@ class Recorder:
         if n in self.stall:
             # Stall until an absolute time: `periods` after this cycle's deadline.
             assert self.loop is not None
-            target = self.loop.t0_ns + round((t + self.stall[n] * PERIOD) * 1e9)
+            target = self.loop.t0_ns + round((t + self.stall[n] * self.period) * 1e9)
             while time.monotonic_ns() < target:
                 time.sleep(50e-6)
         if self.stop_at is not None and n == self.stop_at:
@@ -65,9 +66,9 @@ def run(cycle: Recorder, max_cycles: int | None, cfg: LoopConfig = CFG) -> Loop:
     return loop
 
 
-def gaps(ts: list[float]) -> list[int]:
+def gaps(ts: list[float], period: float = PERIOD) -> list[int]:
     """Deadline steps between consecutive cycles (1 = no deadline skipped)."""
-    return [round((b - a) / PERIOD) for a, b in itertools.pairwise(ts)]
+    return [round((b - a) / period) for a, b in itertools.pairwise(ts)]
 
 
 def test_runs_max_cycles_in_read_update_write_order() -> None:
@@ -103,13 +104,18 @@ def test_counters_agree_with_the_deadlines_seen() -> None:
     assert loop.stats.overruns_total == sum(1 for x in g if x > 1) + (last > 0)
 
 
+SLOW = LoopConfig(rate_hz=100.0, spin_s=150e-6, stats_window=100, overrun_window=100)
+"""100 Hz for the stall tests: a stall ends half a period (5 ms) from the next deadline,
+so the machine's own hiccups cannot change which deadline is next."""
+
+
 @pytest.mark.parametrize(("stall_periods", "expected_skip"), [(1.5, 1), (2.5, 2), (4.5, 4)])
 def test_an_overrun_skips_the_missed_deadlines(stall_periods: float, expected_skip: int) -> None:
-    c = Recorder(stall={10: stall_periods})
-    loop = Loop(c, CFG, max_cycles=30, apply_rt=False)
+    c = Recorder(stall={10: stall_periods}, period=SLOW.period_s)
+    loop = Loop(c, SLOW, max_cycles=20, apply_rt=False)
     c.loop = loop
     result = loop.run()
-    g = gaps(c.ts)
+    g = gaps(c.ts, SLOW.period_s)
     # cycle 10 ended `stall_periods` after its deadline: the next cycle runs at the
     # first deadline still in the future
     assert g[10] == expected_skip + 1
@@ -118,10 +124,10 @@ def test_an_overrun_skips_the_missed_deadlines(stall_periods: float, expected_sk
     last = loop.stats.last_skipped  # the last cycle's skip is invisible in the gaps
     assert result.skipped == expected_skip + sum(unplanned) + last
     assert result.overruns == 1 + len(unplanned) + (last > 0)
-    assert result.cycles == 30
-    assert result.summary is not None and result.summary.cycles == 30
+    assert result.cycles == 20
+    assert result.summary is not None and result.summary.cycles == 20
     # dt after the stall covers the whole gap
-    assert c.dts[11] > (expected_skip + 0.5) * PERIOD
+    assert c.dts[11] > (expected_skip + 0.5) * SLOW.period_s
 
 
 def test_request_stop_from_inside_finishes_the_cycle() -> None:

@@ -144,7 +144,9 @@ def test_request_stop_from_another_thread() -> None:
     loop = Loop(c, CFG, apply_rt=False)
     th = threading.Thread(target=loop.run)
     th.start()
-    time.sleep(0.05)
+    give_up = time.monotonic() + 5.0
+    while loop.stats.cycles < 5 and time.monotonic() < give_up:
+        time.sleep(0.01)
     assert loop.running
     loop.request_stop()
     th.join(timeout=2.0)

@@ -818,6 +818,8 @@ class _McapFile:
                 try:
                     if not (0 < cid < n_channels):
                         raise ValueError(f"unknown channel id {cid!r}")
+                    if type(t_ns) is not int or not (0 <= t_ns < 1 << 64):
+                        raise ValueError(f"time stamp {t_ns!r} is not an integer in [0, 2**64) ns")
                     encoder = encoders[cid]
                     assert encoder is not None
                     data = encoder(t_ns, values)

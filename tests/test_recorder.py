@@ -198,9 +198,11 @@ def test_invalid_messages_are_counted_not_fatal(tmp_path: Path) -> None:
     assert rec.push(cid, T0, (1.0,))  # wrong arity: found by the writer, not the caller
     assert rec.push(99, T0, (1.0, 2.0))  # unknown channel
     assert rec.push(cid, T0 + 1, (object(), 2.0))  # not JSON serialisable
+    assert rec.push(cid, -1, (1.0, 2.0))  # negative time stamp
+    assert rec.push(cid, 1.5, (1.0, 2.0))  # type: ignore[arg-type]  # float time stamp
     assert rec.push(cid, T0 + 2, (1.0, 2.0))
     status = rec.stop()
-    assert (status.written, status.invalid, status.state) == (1, 3, "stopped")
+    assert (status.written, status.invalid, status.state) == (1, 5, "stopped")
     assert "object" in rec.last_invalid
     assert [m.data for m in logread.iter_messages(path, "/x")] == [{"a": 1.0, "b": 2.0}]
 

@@ -203,7 +203,7 @@ def test_invalid_messages_are_counted_not_fatal(tmp_path: Path) -> None:
     assert rec.push(cid, T0 + 2, (1.0, 2.0))
     status = rec.stop()
     assert (status.written, status.invalid, status.state) == (1, 5, "stopped")
-    assert "object" in rec.last_invalid
+    assert "time stamp 1.5" in rec.last_invalid
     assert [m.data for m in logread.iter_messages(path, "/x")] == [{"a": 1.0, "b": 2.0}]
 
 

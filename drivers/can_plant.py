@@ -1,0 +1,257 @@
+"""The plant simulator's side of the CAN link: the mirror image of drivers/can_rig.py.
+
+Receives and checks TORQUE_CMD and CTRL_HEARTBEAT; sends LASER_F/R, MOTOR_xx, ROLLER and
+PLANT_STATUS. The simulator calls, at its own rate:
+
+- :meth:`PlantCanInterface.read` (or ``poll``) to take in torque commands and the
+  controller heartbeat; the newest valid torques are in :attr:`tau` with their age from
+  :meth:`torque_age` (for the converters' own command timeout);
+- :meth:`PlantCanInterface.write` with :class:`PlantOutputs` to send every frame that is
+  due by its DBC period, or the ``send_*`` methods to send one frame now.
+
+Fault injection: :meth:`sender` gives a frame's :class:`drivers.e2e.E2ESender`, whose
+``frozen`` and ``corrupt_crc`` flags freeze its counter or spoil its CRC;
+:meth:`send_error_frame` puts an error frame on the bus (transports that carry them:
+zenoh, virtual). Dropping a frame is not calling its ``send_*``.
+
+Nothing here raises, logs or blocks once active; failures are counted on :attr:`link`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from drivers.can_link import BusFactory, CanLink
+from drivers.can_rig import WHEELS
+from drivers.codec import Codec, FrameCodec, SignalRangeError
+from drivers.e2e import E2ESender
+from drivers.interface import HardwareInterface, LifecycleState, ReturnType
+from drivers.registry import BusConfig
+from rig.signals import LaserMeasurement
+
+RX_FRAMES = ("TORQUE_CMD", "CTRL_HEARTBEAT")
+TX_FRAMES = (
+    "LASER_F",
+    "LASER_R",
+    "MOTOR_FR",
+    "MOTOR_FL",
+    "MOTOR_RR",
+    "MOTOR_RL",
+    "ROLLER",
+    "PLANT_STATUS",
+)
+
+
+@dataclass(frozen=True, slots=True)
+class PlantOutputs:
+    """Everything the rig reports, for one :meth:`PlantCanInterface.write`.
+
+    laser: measured y_i [m], psi_i [rad] (after the simulator's noise/quantisation);
+    laser_state_f/r: LaserState values. omega [rad/s], tau_act [N m], conv_state
+    (ConverterState values) per wheel in WHEELS order; v_R [m/s]; roller_state;
+    plant_state (PlantState), overruns (count), fault_injection_active.
+    """
+
+    laser: LaserMeasurement
+    omega: tuple[float, float, float, float]
+    tau_act: tuple[float, float, float, float]
+    conv_state: tuple[int, int, int, int]
+    v_R: float
+    roller_state: int
+    plant_state: int
+    overruns: int
+    fault_injection_active: bool
+    laser_state_f: int = 0
+    laser_state_r: int = 0
+
+
+def _clamp(frame: FrameCodec, values: list[float]) -> None:
+    """Clamp values in place to the frame's payload ranges (NaN becomes the minimum)."""
+    for k, s in enumerate(frame.payload_signals):
+        v = values[k]
+        if not v >= s.minimum:  # also NaN
+            values[k] = s.minimum
+        elif v > s.maximum:
+            values[k] = s.maximum
+
+
+class PlantCanInterface(HardwareInterface[PlantOutputs]):
+    """Plant side of the rig's bus. See the module docstring for the calling pattern."""
+
+    def __init__(
+        self, cfg: BusConfig, codec: Codec | None = None, bus_factory: BusFactory | None = None
+    ) -> None:
+        super().__init__()
+        self.codec = codec if codec is not None else Codec.from_file(cfg.dbc_path)
+        self.link = CanLink(cfg, self.codec, RX_FRAMES, TX_FRAMES, bus_factory)
+        c = self.codec
+        self._torque_codec = c.frame("TORQUE_CMD")
+        self._hb_codec = c.frame("CTRL_HEARTBEAT")
+        self._id_torque = self._torque_codec.frame_id
+        self._id_hb = self._hb_codec.frame_id
+        self._periods = {f.name: (f.cycle_time or 0.0) for f in self.link.tx_frames}
+        self._next: dict[str, float] = dict.fromkeys(self._periods, 0.0)
+        self._buf: dict[str, list[float]] = {
+            f.name: [0.0] * len(f.payload_signals) for f in self.link.tx_frames
+        }
+        self._frames = {f.name: f for f in self.link.tx_frames}
+        self._receivers = tuple(self.link.receivers.values())
+        self._reset_data(0.0)
+
+    def _reset_data(self, t: float) -> None:
+        self.tau = [0.0, 0.0, 0.0, 0.0]
+        """Newest valid torque commands per wheel [N m], WHEELS order."""
+        self.torque_t: float | None = None
+        """Loop time of the newest valid torque frame [s] (None: none yet)."""
+        self.ctrl_state = -1
+        """Controller safety state from its heartbeat (-1: none yet)."""
+        self.ctrl_overruns = 0
+        self.heartbeat_t: float | None = None
+        """Loop time of the newest valid controller heartbeat [s]."""
+        self.torque_frames = 0
+        """Valid torque frames received since activation."""
+        self._t = t
+        for name in self._next:
+            self._next[name] = t
+
+    # -- lifecycle -----------------------------------------------------------------------
+
+    def on_configure(self) -> None:
+        self.link.open()
+
+    def on_activate(self, t: float) -> None:
+        self._reset_data(t)
+        self.link.reset(t)
+        self.link.reset_counters()
+
+    def on_deactivate(self, t: float) -> None:
+        """Nothing to make safe on the plant side."""
+
+    def on_cleanup(self) -> None:
+        self.link.close()
+
+    # -- receive -------------------------------------------------------------------------
+
+    def _on_frame(self, frame_id: int, data: bytearray) -> None:
+        if frame_id == self._id_torque:
+            _, _, fr, fl, rr, rl = self._torque_codec.decode(data)
+            tau = self.tau
+            tau[0] = fr
+            tau[1] = fl
+            tau[2] = rr
+            tau[3] = rl
+            self.torque_t = self._t
+            self.torque_frames += 1
+        elif frame_id == self._id_hb:
+            _, _, state, overruns = self._hb_codec.decode(data)
+            self.ctrl_state = int(state)
+            self.ctrl_overruns = int(overruns)
+            self.heartbeat_t = self._t
+
+    def read(self, t: float, dt: float) -> ReturnType:
+        """Take in torque frames and heartbeats at loop time ``t`` [s]."""
+        if self._lifecycle is not LifecycleState.ACTIVE:
+            return ReturnType.ERROR
+        self._t = t
+        ok = self.link.drain(t, self._on_frame)
+        for r in self._receivers:
+            r.stale(t)
+        return ReturnType.OK if ok else ReturnType.ERROR
+
+    poll = read
+
+    def torque_age(self, t: float) -> float:
+        """Seconds since the newest valid torque frame (inf if none yet)."""
+        return float("inf") if self.torque_t is None else t - self.torque_t
+
+    def heartbeat_age(self, t: float) -> float:
+        """Seconds since the newest valid controller heartbeat (inf if none yet)."""
+        return float("inf") if self.heartbeat_t is None else t - self.heartbeat_t
+
+    # -- transmit ------------------------------------------------------------------------
+
+    def sender(self, name: str) -> E2ESender:
+        """The E2E sender of frame ``name`` (for fault injection: ``frozen``,
+        ``corrupt_crc``)."""
+        return self.link.senders[name]
+
+    def _send(self, name: str) -> bool:
+        frame = self._frames[name]
+        values = self._buf[name]
+        _clamp(frame, values)
+        msg = self.link.tx_messages[name]
+        try:
+            self.link.senders[name].encode_into(msg.data, values)
+        except SignalRangeError:  # not reachable after clamping
+            return False
+        return self.link.send(msg)
+
+    def send_laser(self, bridge: str, y: float, psi: float, state: int = 0) -> bool:
+        """Send LASER_F (bridge "f") or LASER_R ("r"): y [m], psi [rad]."""
+        name = "LASER_F" if bridge == "f" else "LASER_R"
+        b = self._buf[name]
+        b[0] = float(state)
+        b[1] = y
+        b[2] = psi
+        return self._send(name)
+
+    def send_motor(self, wheel: int, omega: float, tau_act: float, conv_state: int) -> bool:
+        """Send MOTOR_xx for wheel index ``wheel`` (WHEELS order): omega [rad/s], tau [N m]."""
+        name = f"MOTOR_{WHEELS[wheel].upper()}"
+        b = self._buf[name]
+        b[0] = float(conv_state)
+        b[1] = omega
+        b[2] = tau_act
+        return self._send(name)
+
+    def send_roller(self, v_R: float, state: int) -> bool:
+        """Send ROLLER: roller speed v_R [m/s] and its state."""
+        b = self._buf["ROLLER"]
+        b[0] = float(state)
+        b[1] = v_R
+        return self._send("ROLLER")
+
+    def send_status(self, plant_state: int, overruns: int, fault_injection_active: bool) -> bool:
+        """Send PLANT_STATUS (overruns saturate at 65535)."""
+        b = self._buf["PLANT_STATUS"]
+        b[0] = float(plant_state)
+        b[1] = float(min(max(overruns, 0), 65535))
+        b[2] = 1.0 if fault_injection_active else 0.0
+        return self._send("PLANT_STATUS")
+
+    def send_error_frame(self, bus_off: bool = False) -> bool:
+        """Inject an error frame (optionally flagged bus-off)."""
+        return self.link.send_error_frame(bus_off)
+
+    def due(self, name: str, t: float, dt: float = 0.0) -> bool:
+        """True (and the schedule advanced) if frame ``name`` is due at ``t`` [s].
+
+        ``dt`` is the caller's step [s]: a frame due within half a step counts as due now,
+        so float rounding and loop jitter do not push it a whole step late.
+        """
+        nxt = self._next[name]
+        period = self._periods[name]
+        if t < nxt - 0.5 * dt:
+            return False
+        # keep the phase; after a long stall restart from t instead of bursting
+        self._next[name] = nxt + period if t - nxt < period else t + period
+        return True
+
+    def write(self, t: float, dt: float, command: PlantOutputs) -> ReturnType:
+        """Send every frame of ``command`` that is due at loop time ``t`` [s]."""
+        if self._lifecycle is not LifecycleState.ACTIVE:
+            return ReturnType.ERROR
+        ok = True
+        out = command
+        if self.due("LASER_F", t, dt):
+            ok &= self.send_laser("f", out.laser.y_f, out.laser.psi_f, out.laser_state_f)
+        if self.due("LASER_R", t, dt):
+            ok &= self.send_laser("r", out.laser.y_r, out.laser.psi_r, out.laser_state_r)
+        for k, w in enumerate(WHEELS):
+            if self.due(f"MOTOR_{w.upper()}", t, dt):
+                ok &= self.send_motor(k, out.omega[k], out.tau_act[k], out.conv_state[k])
+        if self.due("ROLLER", t, dt):
+            ok &= self.send_roller(out.v_R, out.roller_state)
+        if self.due("PLANT_STATUS", t, dt):
+            ok &= self.send_status(out.plant_state, out.overruns, out.fault_injection_active)
+        return ReturnType.OK if ok else ReturnType.ERROR

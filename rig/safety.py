@@ -23,6 +23,7 @@ the loop period, and every watchdog bound is a number of cycles (docs/safety.md)
 
 from __future__ import annotations
 
+import array
 import enum
 import math
 from dataclasses import dataclass
@@ -59,8 +60,10 @@ class SafetyConfig:
 
     laser_timeout_cycles: FAULT when a bridge has had no valid laser frame for this
         many cycles [cycles].
-    e2e_failure_limit: FAULT when the end-to-end failure count of the drivers' recent
-        window is above this.
+    e2e_failure_limit: FAULT when the end-to-end failures within the last
+        ``e2e_window_cycles`` cycles are more than this.
+    e2e_window_cycles: the window the end-to-end failures are counted over [cycles]
+        (:class:`RecentCount` turns the drivers' running total into that count).
     y_limit_m: flange-contact limit on |y_f|, |y_r| [m].
     psi_limit_rad: limit on |psi_f|, |psi_r| [rad].
     range_debounce_cycles: FAULT when a value is out of range on this many consecutive
@@ -76,6 +79,7 @@ class SafetyConfig:
 
     laser_timeout_cycles: int = bounded(ge=1, le=100_000, unit="cycles")
     e2e_failure_limit: int = bounded(ge=0)
+    e2e_window_cycles: int = bounded(ge=1, le=10_000_000, unit="cycles")
     y_limit_m: float = bounded(gt=0.0, le=0.05, unit="m")
     psi_limit_rad: float = bounded(gt=0.0, le=0.5, unit="rad")
     range_debounce_cycles: int = bounded(ge=1, le=100_000, unit="cycles")
@@ -103,8 +107,8 @@ class SafetyInputs:
 
     laser_age_f, laser_age_r: cycles since the last valid laser frame of each bridge
         (0 = a valid frame was read this cycle) [cycles].
-    e2e_failures: end-to-end check failures (CRC, counter, timeout) in the drivers'
-        recent window.
+    e2e_failures: end-to-end check failures (CRC, counter, timeout) within the last
+        ``e2e_window_cycles`` cycles (from :meth:`RecentCount.update`).
     y_f, y_r: measured lateral displacements [m]; psi_f, psi_r: measured yaw [rad].
     bus_off: the CAN controller is bus-off.
     plant_heartbeat_age: cycles since the plant's last heartbeat [cycles].
@@ -192,6 +196,42 @@ class SafetyData:
     range_count: int = 0
     fault: str = ""
     limit_fraction: float = 0.0
+
+
+class RecentCount:
+    """Events in the last ``window`` cycles, from a running total (O(1), no allocation).
+
+    Feed it a monotonically non-decreasing total once per cycle (e.g. the drivers'
+    ``RigHealth.e2e_errors``); :meth:`update` returns how much the total grew over the
+    last ``window`` cycles, this cycle included. A total that goes down (a driver
+    restarted its counters) counts as a fresh start from that value.
+    """
+
+    __slots__ = ("_i", "_last", "_ring", "count", "window")
+
+    def __init__(self, window: int) -> None:
+        if window < 1:
+            raise ValueError(f"window must be >= 1 cycle, got {window}")
+        self.window = window
+        self._ring = array.array("q", bytes(8 * window))
+        self._i = 0
+        self._last: int | None = None
+        self.count = 0
+        """Events in the window after the last :meth:`update`."""
+
+    def update(self, total: int) -> int:
+        """Take this cycle's running total; return the events in the window."""
+        last = self._last
+        delta = 0 if last is None else total - last
+        if delta < 0:
+            delta = 0
+        self._last = total
+        i = self._i
+        self.count += delta - self._ring[i]
+        self._ring[i] = delta
+        i += 1
+        self._i = 0 if i == self.window else i
+        return self.count
 
 
 _ACTIVE = (State.RUNNING, State.QUICKSTOP)

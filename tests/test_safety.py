@@ -13,6 +13,7 @@ import pytest
 from rig.config import CONFIG_DIR, load_toml
 from rig.errors import ConfigError
 from rig.safety import (
+    RecentCount,
     Request,
     SafetyConfig,
     SafetyData,
@@ -30,6 +31,7 @@ TAU_MAX = 2.0  # [N m] actuator limit handed to the ramps
 CFG = SafetyConfig(
     laser_timeout_cycles=10,
     e2e_failure_limit=3,
+    e2e_window_cycles=100,
     y_limit_m=0.004,
     psi_limit_rad=0.020,
     range_debounce_cycles=3,
@@ -581,3 +583,39 @@ def test_unknown_missing_and_out_of_range_keys_are_refused(tmp_path: Path) -> No
     p.write_text("[safety]\nlaser_timeout_cycles = 0\n")
     with pytest.raises(ConfigError, match=r"s\.toml \[safety\]"):
         load_safety_config(p)
+
+
+# -- the windowed count for the end-to-end failures -------------------------------
+
+
+def test_recent_count_counts_the_growth_over_the_window() -> None:
+    rc = RecentCount(3)
+    totals = [5, 5, 6, 8, 8, 8, 8, 9, 9, 12]
+    got = [rc.update(t) for t in totals]
+    # the first total is the baseline; then per-cycle deltas 0,1,2,0,0,0,1,0,3
+    assert got == [0, 0, 1, 3, 3, 2, 0, 1, 1, 4]
+    assert rc.count == 4
+
+
+def test_recent_count_survives_a_counter_restart() -> None:
+    rc = RecentCount(4)
+    assert [rc.update(t) for t in (10, 12, 0, 1)] == [0, 2, 2, 3]
+
+
+def test_recent_count_drives_the_e2e_watchdog() -> None:
+    m = machine()
+    to_running(m)
+    rc = RecentCount(CFG.e2e_window_cycles)
+    total = 0
+    for k in range(1000):
+        if k % 40 == 0:  # one failure every 40 cycles: at most 3 in any 100
+            total += 1
+        out = m.step(bad(e2e_failures=rc.update(total)))
+        assert out.state == State.RUNNING, k
+    total += 10
+    assert m.step(bad(e2e_failures=rc.update(total))).state == State.FAULT
+
+
+def test_recent_count_refuses_an_empty_window() -> None:
+    with pytest.raises(ValueError, match="window"):
+        RecentCount(0)

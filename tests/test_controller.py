@@ -15,6 +15,7 @@ from control.cascade import (
     RESET_BRIDGE,
     RESET_STATE,
     BridgeState,
+    CascadeOutput,
     CascadeState,
     ControllerParams,
     load_controller_params,
@@ -244,11 +245,12 @@ def _sequence(n: int) -> list[tuple[LaserMeasurement, LateralReference, float, b
 def test_deterministic_bit_for_bit_and_replayable_from_logged_state() -> None:
     seq = _sequence(300)
 
-    def go(s0: object = RESET_STATE, start: int = 0) -> list[object]:
+    def go(s0: CascadeState = RESET_STATE, start: int = 0
+           ) -> list[tuple[CascadeState, CascadeOutput]]:
         s = s0
         res = []
         for m, r, lim, en in seq[start:]:
-            s, o = step(P, s, m, r, lim, en)  # type: ignore[arg-type]
+            s, o = step(P, s, m, r, lim, en)
             res.append((s, o))
         return res
 

@@ -32,7 +32,7 @@ from dataclasses import dataclass
 from typing import Protocol
 
 from rig.loopstats import LoopStats, LoopStatsSummary
-from rig.rt import LoopConfig, RtResult, apply_realtime, gc_paused
+from rig.rt import LoopConfig, RtResult, apply_realtime, gc_paused, switch_interval
 
 
 class Cycle(Protocol):
@@ -117,12 +117,20 @@ class Loop:
     def run(self) -> LoopResult:
         """Run cycles until stopped or ``max_cycles`` is reached; blocks.
 
-        Exceptions from the cycle propagate (after the collector is restored): the
-        cycle is expected to report errors as status, not raise.
+        Applies the real-time options first (in this thread; see :mod:`rig.rt`), then
+        freezes the collector and sets the GIL switch interval as configured, and
+        restores both when it returns. Exceptions from the cycle propagate (after the
+        restore): the cycle is expected to report errors as status, not raise.
         """
         self._stop = False
-        self.rt_results = tuple(apply_realtime(self.config)) if self.apply_rt else ()
-        with gc_paused(self.config.gc_freeze):
+        results = apply_realtime(self.config) if self.apply_rt else []
+        with (
+            gc_paused(self.config.gc_freeze),
+            switch_interval(self.config.switch_interval_s) as switched,
+        ):
+            if switched is not None:
+                results.append(switched)
+            self.rt_results = tuple(results)
             self.running = True
             try:
                 duration_ns = self._run()

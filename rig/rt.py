@@ -16,7 +16,8 @@ runs the loop; :meth:`rig.loop.Loop.run` does so. mlockall is process-wide.
 
 :func:`gc_paused` freezes the objects that exist when the loop starts
 (``gc.freeze``) and disables the cyclic collector while the loop runs; it restores
-the collector afterwards.
+the collector afterwards. :func:`switch_interval` lowers the interpreter's GIL switch
+interval while the loop runs and restores it afterwards.
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ import errno
 import gc
 import os
 import resource
+import sys
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -63,6 +65,9 @@ class LoopConfig:
     mlockall: lock the process's current and future memory (no page faults in the loop).
     timer_slack_s: the loop thread's timer slack [s]; 0 = leave it (Linux default 50 us).
     gc_freeze: ``gc.freeze()`` and disable the cyclic collector while the loop runs.
+    switch_interval_s: ``sys.setswitchinterval`` while the loop runs [s]: how long
+        another Python thread may hold the GIL before it must hand it over; 0 = leave
+        Python's default (5 ms), which a waking loop may otherwise wait for.
     """
 
     rate_hz: float = bounded(gt=0.0, le=20000.0, unit="Hz", default=1000.0)
@@ -76,6 +81,7 @@ class LoopConfig:
     mlockall: bool = bounded(default=False)
     timer_slack_s: float = bounded(ge=0.0, le=1.0, unit="s", default=0.0)
     gc_freeze: bool = bounded(default=True)
+    switch_interval_s: float = bounded(ge=0.0, le=1.0, unit="s", default=0.0)
 
     def __post_init__(self) -> None:
         for cpu in self.cpu_affinity:
@@ -303,6 +309,28 @@ def gc_paused(enabled: bool = True) -> Iterator[None]:
         gc.unfreeze()
         if was_enabled:
             gc.enable()
+
+
+@contextlib.contextmanager
+def switch_interval(interval_s: float) -> Iterator[RtResult | None]:
+    """While the block runs: ``sys.setswitchinterval(interval_s)``; restored after.
+
+    Yields what was done as an :class:`RtResult`, or None for ``interval_s = 0``
+    (leave the interpreter's setting).
+    """
+    if interval_s <= 0.0:
+        yield None
+        return
+    old = sys.getswitchinterval()
+    sys.setswitchinterval(interval_s)
+    try:
+        yield RtResult(
+            "switch_interval_s",
+            True,
+            f"GIL switch interval {interval_s * 1e6:.0f} us (was {old * 1e6:.0f} us)",
+        )
+    finally:
+        sys.setswitchinterval(old)
 
 
 def describe(config: LoopConfig) -> dict[str, Any]:

@@ -193,6 +193,21 @@ def test_rt_options_are_applied_in_the_loop_thread_and_reported() -> None:
     assert loop.rt_results == result.rt_results
 
 
+def test_switch_interval_applies_while_running_and_is_reported() -> None:
+    seen: list[float] = []
+
+    class C(Recorder):
+        def update(self, t: float, dt: float) -> None:
+            seen.append(sys.getswitchinterval())
+
+    before = sys.getswitchinterval()
+    loop = Loop(C(), LoopConfig(rate_hz=RATE, switch_interval_s=2e-4), max_cycles=2)
+    result = loop.run()
+    assert seen == [pytest.approx(2e-4)] * 2
+    assert sys.getswitchinterval() == before
+    assert [r.option for r in result.rt_results] == ["switch_interval_s"]
+
+
 def test_the_loop_does_not_keep_allocating() -> None:
     blocks = array.array("q", bytes(8 * 400))
 

@@ -12,6 +12,7 @@ import dataclasses
 import errno
 import gc
 import os
+import sys
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -29,6 +30,7 @@ from rig.rt import (
     set_affinity,
     set_sched_fifo,
     set_timer_slack,
+    switch_interval,
     timer_slack_ns,
 )
 
@@ -194,6 +196,18 @@ def test_gc_paused_restores_the_previous_collector_state() -> None:
         gc.enable()
     with gc_paused(enabled=False):
         assert gc.isenabled()
+
+
+def test_switch_interval_is_set_inside_and_restored_after() -> None:
+    before = sys.getswitchinterval()
+    with switch_interval(1e-4) as res:
+        assert sys.getswitchinterval() == pytest.approx(1e-4)
+        assert res is not None and res.ok
+        assert res.message == f"GIL switch interval 100 us (was {before * 1e6:.0f} us)"
+    assert sys.getswitchinterval() == before
+    with switch_interval(0.0) as res:
+        assert res is None
+        assert sys.getswitchinterval() == before
 
 
 # -- LoopConfig ------------------------------------------------------------------

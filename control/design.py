@@ -26,6 +26,8 @@ Method (docs/control-design.md has the numbers):
 5. The 2 mm lateral-step response of Figures 8 and 9 is computed with the real,
    saturating controller step on the ZOH-discretised linear plant (exact at the samples
    for a linear plant with a zero-order hold, so no integrator is needed here).
+6. :func:`tune` chose the gains of config/control.toml: the smallest ITAE of those
+   steps at 2 and 6 m/s, subject to robust stability over v_R and margin floors.
 
 Functions take plain numpy arrays; :func:`linear_plant` builds them from the project's
 plant model (plant.linear.state_space). Nothing here runs in the control loop.

@@ -116,7 +116,8 @@ class RigHealth:
     (ENOBUFS); tx_errors / rx_errors: other failures; cmd_clamped / cmd_invalid: torque
     commands clamped to the DBC range / replaced by zero because they were NaN.
     plant_heartbeat_age: time since the last valid PLANT_STATUS [s] (since activation if
-    none); plant_state / plant_overruns / fault_injection_active: its content (-1 / 0 /
+    none); converter_heartbeat_age: the same for the oldest of the four converters'
+    MOTOR_xx frames [s]; plant_state / plant_overruns / fault_injection_active: its content (-1 / 0 /
     False before the first one). converter_state: per wheel (-1 before the first frame).
     """
 
@@ -136,6 +137,7 @@ class RigHealth:
     cmd_clamped: int
     cmd_invalid: int
     plant_heartbeat_age: float
+    converter_heartbeat_age: float
     plant_state: int
     plant_overruns: int
     fault_injection_active: bool
@@ -180,6 +182,7 @@ class RigCanInterface(HardwareInterface[TorqueCommand]):
         self.heartbeat_period = hb_period if hb_period is not None else 0.01
         """CTRL_HEARTBEAT period [s] (DBC GenMsgCycleTime)."""
         self._receivers = tuple(self.link.receivers.values())
+        self._motor_receivers = tuple(self.link.receivers[fid] for fid in self._id_motor)
         self._tau_values = [0.0, 0.0, 0.0, 0.0]
         self._hb_values = [0.0, 0.0]
         self.ctrl_state = CtrlState.DISABLED
@@ -383,6 +386,7 @@ class RigCanInterface(HardwareInterface[TorqueCommand]):
             cmd_clamped=self.cmd_clamped,
             cmd_invalid=self.cmd_invalid,
             plant_heartbeat_age=t - self.plant_t,
+            converter_heartbeat_age=t - min(r.last_ok_t for r in self._motor_receivers),
             plant_state=self.plant_state,
             plant_overruns=self.plant_overruns,
             fault_injection_active=self.fault_injection_active,

@@ -82,6 +82,7 @@ def test_measurements_reach_the_controller(pair: Any) -> None:
     assert h.laser_cycles_f == 0 and h.laser_cycles_r == 0
     assert h.plant_state == 1 and h.plant_overruns == 3
     assert h.plant_heartbeat_age == pytest.approx(1 * DT)  # valid copy at 10 ms
+    assert h.converter_heartbeat_age == pytest.approx(1 * DT)
     assert h.converter_state == (2, 2, 2, 2)
 
 
@@ -155,6 +156,7 @@ def test_missing_frames_time_out(pair: Any) -> None:
     h = rig.health(6 * DT)
     assert h.laser_stale and h.laser_cycles_f == 7
     assert h.plant_heartbeat_age == pytest.approx(6 * DT)
+    assert h.converter_heartbeat_age == pytest.approx(6 * DT)
     assert dict(h.e2e)["LASER_F"].timeout == 1
 
 

@@ -118,7 +118,8 @@ class RigHealth:
     plant_heartbeat_age: time since the last valid PLANT_STATUS [s] (since activation if
     none); converter_heartbeat_age: the same for the oldest of the four converters'
     MOTOR_xx frames [s]; plant_state / plant_overruns / fault_injection_active: the
-    PLANT_STATUS content (-1 / 0 / False before the first one). converter_state: per wheel (-1 before the first frame).
+    PLANT_STATUS content (-1 / 0 / False before the first one). converter_state: per
+    wheel (-1 before the first frame).
     """
 
     t: float

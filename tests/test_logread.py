@@ -85,7 +85,7 @@ def test_drops_of_a_recording_that_did_not_stop_cleanly(tmp_path: Path) -> None:
     rec.start(path)
     for i in range(3000):
         rec.push(cid, T0 + i, (float(i),))
-    time.sleep(0.15)  # status messages with the drop count land in closed chunks
+    time.sleep(0.3)  # status messages with the drop count land in closed chunks
     final = rec.stop()
     assert final.dropped > 0
     data = path.read_bytes()

@@ -144,6 +144,11 @@ def test_frame_channel_round_trip(tmp_path: Path) -> None:
     assert raw["data"] == "AQIDBA==" and raw["data_hex"] == "01020304"
     info = logread.read_info(path)
     assert [c.schema_name for c in info.channels][:2] == [CAN_FRAME_SCHEMA] * 2
+    schema = info.channels[0].schema
+    assert schema["title"] == CAN_FRAME_SCHEMA
+    assert schema["properties"]["data"] == {"type": "string", "contentEncoding": "base64"}
+    assert schema["properties"]["timestamp"]["properties"]["nsec"]["type"] == "integer"
+    assert info.channels[0].message_encoding == "json"
 
 
 def test_dbc_and_config_travel_inside_the_file(tmp_path: Path) -> None:

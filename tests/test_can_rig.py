@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import errno
 import math
+import time
 import uuid
 from collections.abc import Iterator
+from pathlib import Path
 from typing import Any
 
 import can
@@ -290,3 +292,35 @@ def test_state_enums_match_the_dbc() -> None:
     choices = dict(CODEC.frame("CTRL_HEARTBEAT").signals[2].choices)
     assert choices == {s.value: s.name for s in CtrlState}
     assert CAN_ERR_BUSOFF == 0x40
+
+
+VCAN = Path("/sys/class/net/vcan0")
+
+
+@pytest.mark.vcan
+@pytest.mark.skipif(not VCAN.exists(), reason="needs vcan0 (tests/vm/run-vcan)")
+def test_rig_and_plant_over_socketcan_vcan0() -> None:
+    cfg = BusConfig(interface="socketcan", channel="vcan0")
+    rig = RigCanInterface(cfg, CODEC)
+    plant = PlantCanInterface(cfg.for_plant(), CODEC)
+    rig.configure()
+    plant.configure()
+    try:
+        rig.activate(0.0)
+        plant.activate(0.0)
+        with can.Bus(interface="socketcan", channel="vcan0") as other:
+            for k in range(12):
+                t = k * DT
+                rig.write(t, DT, TorqueCommand(1.25, -0.5))
+                plant.write(t, DT, _outputs())
+                other.send(can.Message(arbitration_id=0x7FF, data=b"\x00", is_extended_id=False))
+                time.sleep(0.002)
+                plant.read(t, DT)
+                rig.read(t, DT)
+        assert plant.tau == pytest.approx([1.25, -1.25, -0.5, 0.5])
+        assert rig.laser is not None and rig.laser.y_f == pytest.approx(1.234e-3, abs=1e-6)
+        assert rig.link.unexpected == 0  # the kernel filter kept 0x7FF out
+        assert rig.health(11 * DT).e2e_errors == 0
+    finally:
+        rig.cleanup()
+        plant.cleanup()

@@ -48,7 +48,53 @@ from plant.params import PlantParams
 Rhs = Callable[[float, Sequence[float], Sequence[float]], list[float]]
 
 
-def make_rhs(p: PlantParams, v_R: float, *, creep: bool = True, saturation: bool = True) -> Rhs:
+def contact_point(
+    s: float, y: float, cos_psi: float, sin_psi: float, p: PlantParams
+) -> tuple[float, float, float, float]:
+    """Contact geometry of one wheel (s = +1 right, -1 left) of a bridge at (y, psi).
+
+    Returns (y_c, r, x_c, n_y): the contact point's lateral position on the wheel in
+    the bridge frame [m], the rolling radius (eq. 9) [m], the longitudinal contact
+    shift on the roller [m], and the lateral component of the contact normal [-].
+    """
+    return _contact(s, y, cos_psi, sin_psi, 0.5 * p.f, p.Gamma * p.r0, p.r_bar, p.d,
+                    0.5 * p.f * p.r0 * p.inv_r0_rR, p.Gamma)
+
+
+def _contact(
+    s: float, y: float, cp: float, sp: float, half_f: float, Gam_r0: float, r_bar: float,
+    d: float, xshift: float, Gam: float,
+) -> tuple[float, float, float, float]:
+    y_c = (s * half_f - y) / cp - Gam_r0 * y
+    return y_c, r_bar - s * d * y_c, s * xshift * sp, s * d + Gam * y
+
+
+class NonlinearRhs:
+    """x' = rhs(t, x, u) of the nonlinear model at one v_R, callable like a function.
+
+    ``saturated`` is a bit mask of the wheels whose creep force was limited to mu F_N in
+    the last evaluation (bit 0 fr, 1 fl, 2 rr, 3 rl); integrators use it to refresh their
+    Jacobian when the contact regime changes.
+    """
+
+    __slots__ = ("_cell", "_f", "v_R")
+
+    def __init__(self, f: Rhs, cell: list[int], v_R: float) -> None:
+        self._f = f
+        self._cell = cell
+        self.v_R = v_R
+
+    def __call__(self, t: float, x: Sequence[float], u: Sequence[float]) -> list[float]:
+        return self._f(t, x, u)
+
+    @property
+    def saturated(self) -> int:
+        return self._cell[0]
+
+
+def make_rhs(
+    p: PlantParams, v_R: float, *, creep: bool = True, saturation: bool = True
+) -> NonlinearRhs:
     """The right-hand side x' = rhs(t, x, u) at roller speed v_R [m/s].
 
     ``creep=False`` switches the creep forces off (the conservative system of the
@@ -69,19 +115,20 @@ def make_rhs(p: PlantParams, v_R: float, *, creep: bool = True, saturation: bool
     inv_v = 1.0 / v_R
     omega0 = -v_R / r0
     inv_C = 1.0 / C
+    Gam_r0 = Gam * r0
     cos, sin, sqrt = math.cos, math.sin, math.sqrt
+    contact = _contact
+    cell = [0]
     use_creep = creep
 
     def wheel(
         s: float, y: float, dy: float, cp: float, sp: float, dpsi: float, dom: float,
         tau: float,
-    ) -> tuple[float, float, float]:
-        """(Q_y, Q_psi, domega/dt) contributions of one wheel."""
+    ) -> tuple[float, float, float, int]:
+        """(Q_y, Q_psi, domega/dt, saturated) contributions of one wheel; tau is the bridge's tau_i,
+        applied as s tau_i (right +, left -)."""
         omega = omega0 + dom
-        y_c = (s * half_f - y) / cp - Gam * r0 * y
-        r = r_bar - s * d * y_c
-        x_c = s * xshift * sp
-        n_y = s * d + Gam * y
+        y_c, r, x_c, n_y = contact(s, y, cp, sp, half_f, Gam_r0, r_bar, d, xshift, Gam)
         Om_x = -Gam * dy * cp
         Om_y = omega + Gam * dy * sp
         a_z = a_coef * sp / (cp * cp)
@@ -96,10 +143,12 @@ def make_rhs(p: PlantParams, v_R: float, *, creep: bool = True, saturation: bool
         fx = -c11 * s_x
         fy = -c22 * s_y - c23 * phi
         F2 = fx * fx + fy * fy
+        sat = 0
         if F2 > f_max2:
             scale = f_max / sqrt(F2)
             fx *= scale
             fy *= scale
+            sat = 1
         # Jacobian rows of the contact-point velocity w.r.t. (y', psi', omega)
         wx0 = sp * (1.0 + Gam * r)
         wx1 = -y_c
@@ -111,6 +160,7 @@ def make_rhs(p: PlantParams, v_R: float, *, creep: bool = True, saturation: bool
             fx * wx0 + fy * wy0,
             fx * wx1 + fy * wy1,
             (fx * r + fy * wy2 + s * tau) * inv_C,
+            sat,
         )
 
     def rhs(t: float, x: Sequence[float], u: Sequence[float]) -> list[float]:
@@ -122,11 +172,12 @@ def make_rhs(p: PlantParams, v_R: float, *, creep: bool = True, saturation: bool
         if use_creep:
             cf, sf = cos(psi_f), sin(psi_f)
             cr, sr = cos(psi_r), sin(psi_r)
-            a1, b1, dw_fr = wheel(1.0, y_f, dy_f, cf, sf, dpsi_f, w_fr, tau_f)
-            a2, b2, dw_fl = wheel(-1.0, y_f, dy_f, cf, sf, dpsi_f, w_fl, -tau_f)
-            a3, b3, dw_rr = wheel(1.0, y_r, dy_r, cr, sr, dpsi_r, w_rr, tau_r)
-            a4, b4, dw_rl = wheel(-1.0, y_r, dy_r, cr, sr, dpsi_r, w_rl, -tau_r)
+            a1, b1, dw_fr, s1 = wheel(1.0, y_f, dy_f, cf, sf, dpsi_f, w_fr, tau_f)
+            a2, b2, dw_fl, s2 = wheel(-1.0, y_f, dy_f, cf, sf, dpsi_f, w_fl, tau_f)
+            a3, b3, dw_rr, s3 = wheel(1.0, y_r, dy_r, cr, sr, dpsi_r, w_rr, tau_r)
+            a4, b4, dw_rl, s4 = wheel(-1.0, y_r, dy_r, cr, sr, dpsi_r, w_rl, tau_r)
             Q0, Q1, Q2, Q3 = a1 + a2, a3 + a4, b1 + b2, b3 + b4
+            cell[0] = s1 | (s2 << 1) | (s3 << 2) | (s4 << 3)
         else:
             Q0 = Q1 = Q2 = Q3 = 0.0
             dw_fr, dw_fl, dw_rr, dw_rl = tau_f * inv_C, -tau_f * inv_C, tau_r * inv_C, -tau_r * inv_C
@@ -135,7 +186,7 @@ def make_rhs(p: PlantParams, v_R: float, *, creep: bool = True, saturation: bool
         return [dy_f, dy_r, dpsi_f, dpsi_r, acc[0], acc[1], acc[2], acc[3],
                 dw_fr, dw_fl, dw_rr, dw_rl]
 
-    return rhs
+    return NonlinearRhs(rhs, cell, v_R)
 
 
 def _solve4(

@@ -36,7 +36,7 @@ def mass_and_bias(
 
 
 def generate() -> str:
-    import sympy as sp
+    import sympy as sp  # type: ignore[import-untyped]
 
     t = sp.symbols("t")
     M, m, B, k, g, d, f, Gam = sp.symbols("M m B k g d f Gamma", positive=True)
@@ -78,7 +78,7 @@ def generate() -> str:
     fn = {"cos": "math.cos", "sin": "math.sin", "tan": "math.tan"}
 
     def code(e: sp.Expr) -> str:
-        s = sp.pycode(e, fully_qualified_modules=False)
+        s: str = sp.pycode(e, fully_qualified_modules=False)
         for a, b in fn.items():
             s = s.replace(f"math.{a}", a).replace(a + "(", b + "(")
         return s

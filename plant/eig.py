@@ -70,7 +70,7 @@ def sweep(
     if not step > 0.0:
         raise ValueError(f"need step > 0, got {step}")
     n = int(np.floor((vmax - vmin) / step + 1e-9)) + 1
-    v = vmin + step * np.arange(n)
+    v: Array = vmin + step * np.arange(n, dtype=np.float64)
     ev = np.linalg.eigvals(state_matrices(p, v))
     ev = track_branches(ev.astype(np.complex128))
     crossings: list[Crossing] = []

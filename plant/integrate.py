@@ -93,14 +93,15 @@ class Ros2:
         return cls(rhs, W, h, n_sub)
 
     def _winv_for(self, h: float) -> Array:
-        w = self._winv.get(h)
-        if w is None:
-            w = np.linalg.inv(self._eye - GAMMA * h * self._W)
-            self._winv[h] = w
+        cached = self._winv.get(h)
+        if cached is not None:
+            return cached
+        w: Array = np.linalg.inv(self._eye - GAMMA * h * self._W).astype(np.float64)
+        self._winv[h] = w
         return w
 
     def _pattern_now(self) -> int:
-        return self.rhs.saturated if self._tracks else 0  # type: ignore[attr-defined, no-any-return]
+        return int(getattr(self.rhs, "saturated", 0))
 
     def _advance(self, x: Array, u: tuple[float, float], t: float, h: float, depth: int) -> Array:
         rhs = self.rhs

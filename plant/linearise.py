@@ -2,18 +2,16 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-
 import numpy as np
 from numpy.typing import NDArray
 
-from plant.nonlinear import Rhs
+from plant.nonlinear import FloatVec, Rhs
 
 Array = NDArray[np.float64]
 
 
 def linearise(
-    rhs: Rhs, x0: Sequence[float], u0: Sequence[float], *, t: float = 0.0,
+    rhs: Rhs, x0: FloatVec, u0: FloatVec, *, t: float = 0.0,
     rel_step: float = 1e-6, abs_step: float = 1e-6,
 ) -> tuple[Array, Array]:
     """(A, B) = (d rhs/dx, d rhs/du) at (x0, u0) by central differences.

@@ -42,10 +42,16 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Sequence
 
+import numpy as np
+from numpy.typing import NDArray
+
 from plant._lagrange import mass_and_bias
 from plant.params import PlantParams
 
-Rhs = Callable[[float, Sequence[float], Sequence[float]], list[float]]
+FloatVec = Sequence[float] | NDArray[np.float64]
+"""A state or input vector: a float sequence or a float64 array."""
+
+Rhs = Callable[[float, FloatVec, FloatVec], list[float]]
 
 
 def contact_point(
@@ -84,7 +90,7 @@ class NonlinearRhs:
         self._cell = cell
         self.v_R = v_R
 
-    def __call__(self, t: float, x: Sequence[float], u: Sequence[float]) -> list[float]:
+    def __call__(self, t: float, x: FloatVec, u: FloatVec) -> list[float]:
         return self._f(t, x, u)
 
     @property
@@ -163,7 +169,7 @@ def make_rhs(
             sat,
         )
 
-    def rhs(t: float, x: Sequence[float], u: Sequence[float]) -> list[float]:
+    def rhs(t: float, x: FloatVec, u: FloatVec) -> list[float]:
         y_f, y_r, psi_f, psi_r, dy_f, dy_r, dpsi_f, dpsi_r, w_fr, w_fl, w_rr, w_rl = x
         tau_f, tau_r = u[0], u[1]
         m00, m01, m02, m03, m11, m12, m13, m22, m23, m33, h0, h1, h2, h3 = mass_and_bias(
@@ -180,7 +186,8 @@ def make_rhs(
             cell[0] = s1 | (s2 << 1) | (s3 << 2) | (s4 << 3)
         else:
             Q0 = Q1 = Q2 = Q3 = 0.0
-            dw_fr, dw_fl, dw_rr, dw_rl = tau_f * inv_C, -tau_f * inv_C, tau_r * inv_C, -tau_r * inv_C
+            dw_fr, dw_fl = tau_f * inv_C, -tau_f * inv_C
+            dw_rr, dw_rl = tau_r * inv_C, -tau_r * inv_C
         acc = _solve4(m00, m01, m02, m03, m11, m12, m13, m22, m23, m33,
                       Q0 - h0, Q1 - h1, Q2 - h2, Q3 - h3)
         return [dy_f, dy_r, dpsi_f, dpsi_r, acc[0], acc[1], acc[2], acc[3],
@@ -215,7 +222,7 @@ def _solve4(
     return x0, x1, x2, x3
 
 
-def energy(x: Sequence[float], p: PlantParams, v_R: float) -> float:
+def energy(x: FloatVec, p: PlantParams, v_R: float) -> float:
     """T + V of eq. (3)-(4) [J] at state x (wheel speeds omega_ij = omega_0 + dOmega_ij)."""
     y_f, y_r, psi_f, psi_r, dy_f, dy_r, dpsi_f, dpsi_r = x[:8]
     omega0 = -v_R / p.r0

@@ -7,16 +7,16 @@ from pathlib import Path
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
 
-from plant.eig import Sweep  # noqa: E402
+from plant.eig import Sweep
 
 
 def plot_eigenvalues(sw: Sweep, path: str | Path, title: str = "") -> None:
     """Figure 5 (all eigenvalues, symlog real axis) and Figure 6 (detail at the imaginary
     axis) side by side, coloured by v_R."""
-    n, k = sw.eig.shape
+    k = sw.eig.shape[1]
     v = np.repeat(sw.v_R, k)
     ev = sw.eig.reshape(-1)
     fig, (a5, a6) = plt.subplots(1, 2, figsize=(13, 5.2))

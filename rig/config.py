@@ -62,6 +62,16 @@ def load_toml(path: str | Path) -> dict[str, Any]:
         raise ConfigError(f"{p}: cannot read: {exc}") from exc
 
 
+def _within(key: str, v: float, bound: float) -> bool:
+    if key == "gt":
+        return v > bound
+    if key == "ge":
+        return v >= bound
+    if key == "lt":
+        return v < bound
+    return v <= bound
+
+
 def _check_value(name: str, value: Any, hint: Any, meta: Mapping[str, Any], where: str) -> Any:
     origin = typing.get_origin(hint)
     if hint is float:
@@ -89,14 +99,9 @@ def _check_value(name: str, value: Any, hint: Any, meta: Mapping[str, Any], wher
         )
         return value
     if isinstance(value, (int, float)) and not isinstance(value, bool):
-        for key, ok, text in (
-            ("gt", lambda v, b: v > b, ">"),
-            ("ge", lambda v, b: v >= b, ">="),
-            ("lt", lambda v, b: v < b, "<"),
-            ("le", lambda v, b: v <= b, "<="),
-        ):
+        for key, text in (("gt", ">"), ("ge", ">="), ("lt", "<"), ("le", "<=")):
             bound = meta.get(key)
-            if bound is not None and not ok(value, bound):
+            if bound is not None and not _within(key, float(value), float(bound)):
                 unit = f" {meta['unit']}" if meta.get("unit") else ""
                 raise ConfigError(
                     f"{where}: key '{name}' = {value!r}{unit} is out of range "
@@ -161,10 +166,7 @@ def apply_overrides(doc: dict[str, Any], overrides: Sequence[str]) -> dict[str, 
         node: dict[str, Any] = out
         for k in keys[:-1]:
             child = node.get(k)
-            if not isinstance(child, dict):
-                child = {}
-            else:
-                child = dict(child)
+            child = dict(child) if isinstance(child, dict) else {}
             node[k] = child
             node = child
         node[keys[-1]] = value

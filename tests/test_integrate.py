@@ -35,7 +35,7 @@ def _reference(rhs: Rhs, n: int) -> np.ndarray:
     x = _x0()
     for k in range(n):
         u = _u(k)
-        x = solve_ivp(lambda t, xx: rhs(t, xx, u), (0.0, H), x, method="Radau",
+        x = solve_ivp(lambda t, xx, u=u: rhs(t, xx, u), (0.0, H), x, method="Radau",
                       rtol=1e-10, atol=1e-14).y[:, -1]
     return x
 

@@ -137,7 +137,7 @@ def test_numerical_linearisation_matches_eq13(p: PlantParams, v: float, track: s
     ratios = _expected_ratio(pp)
     idx = {"y": (0, 1), "psi": (2, 3), "dy": (4, 5)}
     special = {}
-    for (a, b), rat in ratios.items():
+    for (_, b), rat in ratios.items():
         for i in range(2):
             special[(4 + i, idx[b][i])] = rat
     for i in range(12):

@@ -33,6 +33,7 @@ from collections.abc import Sequence
 from typing import Any
 
 import can
+import can.typechecking
 import zenoh
 
 from drivers.zenoh_session import ZenohSessionConfig, open_session
@@ -109,7 +110,7 @@ def _as_tuple(value: object, name: str) -> tuple[str, ...]:
     raise can.CanInitializationError(f"zenoh bus: {name} must be a list of endpoints")
 
 
-class ZenohBus(can.BusABC):  # type: ignore[misc]
+class ZenohBus(can.BusABC):
     """A CAN bus whose frames travel over zenoh (see the module docstring).
 
     channel: the bus name in the key expressions (default "rig0").
@@ -267,5 +268,5 @@ class ZenohBus(can.BusABC):  # type: ignore[misc]
                 self._session.close()
 
     @staticmethod
-    def _detect_available_configs() -> list[dict[str, Any]]:
+    def _detect_available_configs() -> list[can.typechecking.AutoDetectedConfig]:
         return [{"interface": "zenoh", "channel": "rig0"}]

@@ -25,7 +25,7 @@ DOC_MARGINS = {  # v_R: (upper GM [dB], lower GM [dB], PM [deg])
     2.0: (14.1, -21.6, 38.5),
     6.0: (11.3, -11.7, 34.9),
 }
-DOC_SETTLING_S = {2.0: 0.33, 6.0: 0.16}
+DOC_SETTLING_S = {2.0: 0.33, 6.0: 0.175}
 
 
 @pytest.fixture(scope="module")

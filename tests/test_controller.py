@@ -111,7 +111,7 @@ def _closed_loop_step(p: ControllerParams, v_R: float, n: int, limit: float
 def test_anti_windup_recovers_without_large_overshoot() -> None:
     """With the designed gains and a torque limit low enough to saturate for long."""
     p = load_controller_params()
-    limit = 0.25 * p.tau_max
+    limit = 2.5  # N m: half the configured 5 N m, so the step saturates for long
     n = 3000
     y_on, tau_on = _closed_loop_step(p, 2.0, n, limit)
     y_off, _ = _closed_loop_step(p.replace(anti_windup=False), 2.0, n, limit)

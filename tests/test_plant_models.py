@@ -207,3 +207,15 @@ def test_full_scale_ngt_sweep_runs() -> None:
     parts = linear_parts(p)
     # on a real track the 1/(r0 + rR) terms vanish: wheel rows have no psi coupling
     assert parts.K0[8, 2] == 0.0 and parts.K0[9, 2] == 0.0
+
+
+def test_hand_written_lagrange_terms_equal_the_symbolic_derivation(p: PlantParams) -> None:
+    from plant._lagrange import mass_and_bias
+    from plant.nonlinear import lagrange_terms
+
+    rng = np.random.default_rng(7)
+    for _ in range(20):
+        q = rng.normal(size=8) * np.array([3e-3, 3e-3, 0.05, 0.05, 0.1, 0.1, 1.0, 1.0])
+        args = (*map(float, q), p.M, p.m, p.B, p.k, p.g, p.d, p.f, p.Gamma)
+        np.testing.assert_allclose(lagrange_terms(*args), mass_and_bias(*args),
+                                   rtol=1e-10, atol=1e-14)

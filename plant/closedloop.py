@@ -87,11 +87,11 @@ def simulate(
     the controller (used for frequency-response estimation).
     """
     Ts = c.Ts
-    n = int(round(duration / Ts)) + 1
+    n = round(duration / Ts) + 1
     stepper = plant_stepper(model, p, v_R, Ts, n_sub)
     x = np.zeros(12) if x0 is None else np.asarray(x0, dtype=float).copy()
     out = np.zeros((n, 12))
-    t = np.arange(n) * Ts
+    t: Array = np.arange(n, dtype=np.float64) * Ts
     yr = np.empty(n)
     tau = np.zeros((n, 2))
     sat = np.zeros(n, dtype=bool)

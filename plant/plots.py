@@ -9,8 +9,13 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
+from numpy.typing import NDArray
 
+from plant.closedloop import SimResult
 from plant.eig import Sweep
+from plant.frf import Frf
+
+Array = NDArray[np.float64]
 
 
 def plot_eigenvalues(sw: Sweep, path: str | Path, title: str = "") -> None:
@@ -43,6 +48,60 @@ def plot_eigenvalues(sw: Sweep, path: str | Path, title: str = "") -> None:
     cb.set_label("v_R [m/s]")
     if title:
         fig.suptitle(title)
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def plot_step(results: list[SimResult], path: str | Path, tau_max: float) -> None:
+    """Figures 8/9: desired and actual lateral displacement, and the torques, per model."""
+    fig, (ay, at) = plt.subplots(2, 1, figsize=(9, 7), sharex=True)
+    r0 = results[0]
+    ay.plot(r0.t, r0.y_ref * 1e3, "k--", lw=1.2, label="y_ref")
+    styles = {"linear": "-", "nonlinear": ":"}
+    for r in results:
+        ls = styles.get(r.model, "-")
+        ay.plot(r.t, r.y_f * 1e3, ls, label=f"y_f {r.model}")
+        ay.plot(r.t, r.y_r * 1e3, ls, label=f"y_r {r.model}")
+        at.plot(r.t, r.tau_f, ls, label=f"tau_f {r.model}")
+        at.plot(r.t, r.tau_r, ls, label=f"tau_r {r.model}")
+    for s in (1, -1):
+        at.axhline(s * tau_max, color="grey", lw=0.8, ls="--")
+    ay.set_ylabel("lateral displacement [mm]")
+    at.set_ylabel("control torque [N m]")
+    at.set_xlabel("t [s]")
+    ay.set_title(f"Closed-loop step at v_R = {r0.v_R:g} m/s")
+    for a in (ay, at):
+        a.grid(True, lw=0.3)
+        a.legend(fontsize=8, ncol=2)
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def plot_frf(estimates: dict[str, Frf], path: str | Path, title: str = "",
+             reference: tuple[Array, NDArray[np.complex128]] | None = None) -> None:
+    """Figure 7: Bode plot (magnitude, phase) and coherence of estimated responses."""
+    fig, (am, ap, ac) = plt.subplots(3, 1, figsize=(9, 9), sharex=True)
+    for name, e in estimates.items():
+        k = e.f > 0
+        am.semilogx(e.f[k], e.magnitude_db[k], label=name)
+        ap.semilogx(e.f[k], e.phase_deg[k], label=name)
+        ac.semilogx(e.f[k], e.coherence[k], label=name)
+    if reference is not None:
+        f, H = reference
+        am.semilogx(f, 20 * np.log10(np.abs(H)), "k--", lw=1, label="linear model, analytic")
+        ap.semilogx(f, np.degrees(np.unwrap(np.angle(H))), "k--", lw=1,
+                    label="linear model, analytic")
+    am.set_ylabel("|y_f / tau_f| [dB re 1 m/(N m)]")
+    ap.set_ylabel("phase [deg]")
+    ac.set_ylabel("coherence")
+    ac.set_xlabel("f [Hz]")
+    ac.set_ylim(0, 1.05)
+    am.set_title(title or "Frequency response tau_f -> y_f")
+    for a in (am, ap, ac):
+        a.grid(True, which="both", lw=0.3)
+        a.legend(fontsize=8)
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=120)
     plt.close(fig)

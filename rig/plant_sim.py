@@ -1,0 +1,732 @@
+"""The plant simulator: the nonlinear running-gear model behind the rig's CAN protocol.
+
+:class:`PlantSimulator` is a :class:`rig.loop.Cycle` run by the project's fixed-rate
+loop (:class:`rig.loop.Loop`) at its own rate (``[loop]`` of config/plant-sim.toml,
+1 kHz). Each cycle:
+
+- ``read(t, dt)``: take in the torque frames and controller heartbeats
+  (:class:`drivers.can_plant.PlantCanInterface`), fault commands that arrived over zenoh,
+  and the scenario's faults that are due; notice skipped periods (an overrun);
+- ``update(t, dt)``: the four converters (each with its own command timeout, an optional
+  rate limit and first-order lag), then one period of the nonlinear model
+  (:func:`plant.nonlinear.make_rhs`, :class:`plant.integrate.Ros2`) with
+  tau_i = (tau_ir - tau_il) / 2, then the laser sensors (noise, latency, quantisation,
+  range);
+- ``write(t, dt)``: send LASER_F/R, MOTOR_xx, ROLLER and PLANT_STATUS when due by their
+  DBC periods (``PlantCanInterface.due``), minus the frames a fault drops.
+
+Time: ``t`` is the loop's time (deadline index times the period, so it jumps over
+skipped deadlines). The simulated time advances by exactly one nominal period per
+cycle; a period the loop skipped is not simulated but counted as lost real time
+(:attr:`PlantSimulator.lost_periods`), the overrun is counted
+(:attr:`PlantSimulator.overruns`, sent in PLANT_STATUS) and the plant state is
+DEGRADED for ``degraded_hold_s`` after it.
+
+Threads: the loop thread runs the cycle; zenoh callbacks only append to a deque that
+the loop drains; :meth:`PlantSimulator.status` may be called from any thread.
+"""
+
+from __future__ import annotations
+
+import collections
+import contextlib
+import dataclasses
+import json
+import math
+import random
+import threading
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from drivers.can_link import BusFactory, error_frame
+from drivers.can_plant import TX_FRAMES, PlantCanInterface
+from drivers.can_rig import ConverterState, LaserState, PlantState, RollerState
+from drivers.codec import Codec
+from drivers.registry import DEFAULT_BUS_TOML, BusConfig
+from drivers.zenoh_session import ZenohSessionConfig, open_session
+from plant.integrate import Ros2
+from plant.nonlinear import make_rhs
+from plant.params import PlantParams, load_plant_params
+from rig.config import CONFIG_DIR, apply_overrides, bounded, from_table, load_toml
+from rig.errors import ConfigError, RigError
+from rig.faults import Fault, FaultKind, fault_from_json, fault_key, status_key
+from rig.loop import Loop, LoopResult
+from rig.loopstats import LoopStats
+from rig.rt import LoopConfig, loop_config_from_doc
+
+DEFAULT_PLANT_SIM_TOML = CONFIG_DIR / "plant-sim.toml"
+
+_I_LASER_F = TX_FRAMES.index("LASER_F")
+_I_LASER_R = TX_FRAMES.index("LASER_R")
+_I_MOTOR = tuple(TX_FRAMES.index(f"MOTOR_{w}") for w in ("FR", "FL", "RR", "RL"))
+_I_ROLLER = TX_FRAMES.index("ROLLER")
+_I_STATUS = TX_FRAMES.index("PLANT_STATUS")
+_INF = math.inf
+
+
+# -- configuration ---------------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class ConverterConfig:
+    """The four wheel-motor converters (identical).
+
+    cmd_timeout_s: a converter that has had no valid torque frame for this long sets its
+    torque to zero and reports CMD_TIMEOUT [s].
+    lag_s: time constant of the first-order lag from command to torque [s] (0 = none).
+    rate_limit: largest torque slew rate [N m/s] (0 = none).
+    asymmetry_tol: the right and left commands of a bridge count as asymmetric when
+    |tau_ir + tau_il| exceeds this [N m].
+    """
+
+    cmd_timeout_s: float = bounded(gt=0.0, le=10.0, unit="s", default=0.02)
+    lag_s: float = bounded(ge=0.0, le=10.0, unit="s", default=0.0)
+    rate_limit: float = bounded(ge=0.0, le=1e6, unit="N m/s", default=0.0)
+    asymmetry_tol: float = bounded(ge=0.0, le=40.0, unit="N m", default=0.015)
+
+
+@dataclass(frozen=True, slots=True)
+class SensorConfig:
+    """The two laser sensors (one per axle bridge).
+
+    noise_y, noise_psi: white Gaussian noise, standard deviation [m], [rad].
+    quant_y, quant_psi: quantisation step [m], [rad]; 0 = the DBC resolution, which is
+    also the floor (a finer step is refused: the frame cannot carry it).
+    latency_samples: the laser values are delayed by this many plant periods.
+    seed: of the noise generator (reproducible runs).
+    """
+
+    noise_y: float = bounded(ge=0.0, le=1e-3, unit="m", default=1e-6)
+    noise_psi: float = bounded(ge=0.0, le=1e-2, unit="rad", default=10e-6)
+    quant_y: float = bounded(ge=0.0, le=1e-3, unit="m", default=0.0)
+    quant_psi: float = bounded(ge=0.0, le=1e-2, unit="rad", default=0.0)
+    latency_samples: int = bounded(ge=0, le=1000, default=0)
+    seed: int = bounded(ge=0, default=1)
+
+
+@dataclass(frozen=True, slots=True)
+class RollerConfig:
+    """The roller drive.
+
+    v_R: roller surface speed [m/s] (after the ramp).
+    v_R_start: speed at start [m/s] when ramping (ramp_s > 0); the model needs v_R > 0.
+    ramp_s: duration of the linear ramp from v_R_start to v_R [s] (0 = no ramp).
+    ramp_step: the ramp is a staircase of this step [m/s]; each level's integrator is
+    built at start-up (a new Jacobian per level), none in the loop.
+    """
+
+    v_R: float = bounded(gt=0.0, le=60.0, unit="m/s", default=2.0)
+    v_R_start: float = bounded(gt=0.0, le=60.0, unit="m/s", default=0.5)
+    ramp_s: float = bounded(ge=0.0, le=3600.0, unit="s", default=0.0)
+    ramp_step: float = bounded(gt=0.0, le=60.0, unit="m/s", default=0.05)
+
+    def levels(self) -> tuple[float, ...]:
+        """The speeds of the staircase [m/s], first to last (one level without a ramp)."""
+        if self.ramp_s <= 0.0 or self.v_R_start == self.v_R:
+            return (self.v_R,)
+        n = max(1, math.ceil(abs(self.v_R - self.v_R_start) / self.ramp_step - 1e-9))
+        return tuple(self.v_R_start + (self.v_R - self.v_R_start) * k / n for k in range(n + 1))
+
+
+@dataclass(frozen=True, slots=True)
+class CommandConfig:
+    """The zenoh session on which the plant takes fault commands and answers status.
+
+    enabled: open it. zenoh: the session (a commander connects to its listen endpoint).
+    Keys: rig/plant/<channel>/fault (put or get with a JSON fault), rig/plant/<channel>/
+    status (get: JSON status).
+    """
+
+    enabled: bool = bounded(default=True)
+    zenoh: ZenohSessionConfig = dataclasses.field(
+        default_factory=lambda: ZenohSessionConfig(listen=("tcp/127.0.0.1:7461",))
+    )
+
+
+@dataclass(frozen=True, slots=True)
+class PlantSimConfig:
+    """The ``[plant_sim]`` table of config/plant-sim.toml.
+
+    plant: the plant parameter file (relative to config/ unless absolute).
+    n_sub: integrator sub-steps per period. degraded_hold_s: PLANT_STATUS shows DEGRADED
+    for this long after an overrun [s]. report_interval_s: how often ``rig plant``
+    prints its timing report and warnings [s].
+    """
+
+    plant: str = bounded(default="plant.toml")
+    n_sub: int = bounded(ge=1, le=100, default=1)
+    degraded_hold_s: float = bounded(gt=0.0, le=3600.0, unit="s", default=1.0)
+    report_interval_s: float = bounded(gt=0.0, le=3600.0, unit="s", default=1.0)
+    converter: ConverterConfig = dataclasses.field(default_factory=ConverterConfig)
+    sensor: SensorConfig = dataclasses.field(default_factory=SensorConfig)
+    roller: RollerConfig = dataclasses.field(default_factory=RollerConfig)
+    command: CommandConfig = dataclasses.field(default_factory=CommandConfig)
+
+    @property
+    def plant_path(self) -> Path:
+        p = Path(self.plant)
+        return p if p.is_absolute() else CONFIG_DIR / p
+
+
+@dataclass(frozen=True, slots=True)
+class PlantSimSetup:
+    """Everything ``rig plant`` runs with: the simulator, its loop, its side of the bus."""
+
+    sim: PlantSimConfig
+    loop: LoopConfig
+    bus: BusConfig
+
+
+def load_setup(
+    path: str | Path | None = None,
+    overrides: Sequence[str] = (),
+    bus_path: str | Path | None = None,
+) -> PlantSimSetup:
+    """Load config/plant-sim.toml (``[plant_sim]``, ``[loop]``) and the ``[bus]`` table
+    of ``bus_path`` (default config/bus.toml), apply ``section.key=value`` overrides
+    (``plant_sim.*``, ``loop.*``, ``bus.*``), and mirror the bus for the plant side."""
+    p = Path(path) if path is not None else DEFAULT_PLANT_SIM_TOML
+    doc = load_toml(p)
+    unknown = sorted(set(doc) - {"plant_sim", "loop"})
+    if unknown:
+        raise ConfigError(f"{p}: unknown table(s) {', '.join(map(repr, unknown))}; expected "
+                          "[plant_sim] and [loop] (the bus comes from the bus file)")
+    bp = Path(bus_path) if bus_path is not None else DEFAULT_BUS_TOML
+    bus_doc = load_toml(bp)
+    if "bus" not in bus_doc:
+        raise ConfigError(f"{bp}: missing table [bus]")
+    doc = {"plant_sim": doc.get("plant_sim", {}), "loop": doc.get("loop", {}),
+           "bus": bus_doc["bus"]}
+    for item in overrides:
+        head = item.split("=", 1)[0].strip().split(".", 1)[0]
+        if head not in doc:
+            raise ConfigError(f"override {item!r}: section must be plant_sim, loop or bus")
+    doc = apply_overrides(doc, overrides)
+    where = f"{p}" + (" (with overrides)" if overrides else "")
+    sim = from_table(PlantSimConfig, doc["plant_sim"], f"{where} [plant_sim]")
+    loop = loop_config_from_doc(doc, f"{where} [loop]")
+    bus = from_table(BusConfig, doc["bus"], f"{bp} [bus]").for_plant()
+    return PlantSimSetup(sim=sim, loop=loop, bus=bus)
+
+
+# -- status ----------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class PlantSimStatus:
+    """A snapshot of the simulator (any thread; fields may be one cycle apart).
+
+    t: loop time [s]; sim_time: simulated time [s]; cycles; overruns: cycles that
+    overran; lost_periods / lost_time_s: periods skipped, not simulated [count, s];
+    plant_state: PlantState value; v_R [m/s]; x: the model state (12, plant/nonlinear.py
+    order); tau_applied: (tau_f, tau_r) into the model [N m]; conv_state: per wheel;
+    torque_frames: valid torque frames; asymmetric_cycles: cycles whose commands were
+    not equal and opposite on a bridge; fault_active; faults_applied; command_errors.
+    """
+
+    t: float
+    sim_time: float
+    cycles: int
+    overruns: int
+    lost_periods: int
+    lost_time_s: float
+    plant_state: int
+    v_R: float
+    x: tuple[float, ...]
+    tau_applied: tuple[float, float]
+    conv_state: tuple[int, int, int, int]
+    torque_frames: int
+    asymmetric_cycles: int
+    fault_active: bool
+    faults_applied: int
+    command_errors: int
+
+    def as_dict(self) -> dict[str, Any]:
+        """The snapshot as JSON-ready data."""
+        return dataclasses.asdict(self)
+
+
+# -- the simulator ---------------------------------------------------------------------
+
+
+class PlantSimulator:
+    """The simulated rig: a :class:`rig.loop.Cycle` (read / update / write).
+
+    setup: configuration; params: plant parameters (default: ``setup.sim.plant_path``);
+    scenario: faults to inject at their times; codec, bus_factory: as for
+    :class:`drivers.can_plant.PlantCanInterface` (tests). Call :meth:`open` first and
+    :meth:`close` last; :meth:`run` runs the fixed-rate loop in the calling thread, or
+    call the three cycle methods yourself (tests) with ``t = k * period``.
+    """
+
+    def __init__(
+        self,
+        setup: PlantSimSetup,
+        *,
+        params: PlantParams | None = None,
+        scenario: Sequence[Fault] = (),
+        codec: Codec | None = None,
+        bus_factory: BusFactory | None = None,
+    ) -> None:
+        cfg = setup.sim
+        self.setup = setup
+        self.cfg = cfg
+        self.period = setup.loop.period_s
+        """Nominal period [s]."""
+        self.params = params if params is not None else load_plant_params(cfg.plant_path)
+        self.iface = PlantCanInterface(setup.bus, codec, bus_factory)
+        codec = self.iface.codec
+        # model: one integrator per v_R level, built now (0.7 ms each), none in the loop
+        self.levels = cfg.roller.levels()
+        self._steppers = [
+            Ros2.about_equilibrium(make_rhs(self.params, v), self.period, cfg.n_sub)
+            for v in self.levels
+        ]
+        self._level = 0
+        self._stepper = self._steppers[0]
+        self.v_R = self.levels[0]
+        """Current roller speed of the model [m/s]."""
+        self._ramp_dt = cfg.roller.ramp_s / (len(self.levels) - 1) if len(self.levels) > 1 \
+            else _INF
+        self.x: NDArray[np.float64] = np.zeros(12)
+        """Model state (plant/nonlinear.py order): dOmega relative to -v_R / r0."""
+        # sensors
+        lf = codec.frame("LASER_F")
+        sy = lf.signals[lf.index("y_f")]
+        spsi = lf.signals[lf.index("psi_f")]
+        s = cfg.sensor
+        for name, q, res in (("quant_y", s.quant_y, sy.scale), ("quant_psi", s.quant_psi,
+                                                                  spsi.scale)):
+            if 0.0 < q < res * (1.0 - 1e-9):
+                raise ConfigError(f"[plant_sim.sensor] {name} = {q!r} is finer than the DBC "
+                                  f"resolution {res!r} (the floor)")
+        self.q_y = s.quant_y if s.quant_y > 0.0 else sy.scale
+        """Quantisation step of y [m]."""
+        self.q_psi = s.quant_psi if s.quant_psi > 0.0 else spsi.scale
+        """Quantisation step of psi [rad]."""
+        self.y_max = min(sy.maximum, -sy.minimum)
+        """Laser range in y (the DBC range) [m]."""
+        self.psi_max = min(spsi.maximum, -spsi.minimum)
+        """Laser range in psi [rad]."""
+        self._rng = random.Random(s.seed)
+        n_delay = s.latency_samples + 1
+        self._delay = [[0.0, 0.0, 0.0, 0.0] for _ in range(n_delay)]
+        self._delay_i = 0
+        self.laser_out = [0.0, 0.0, 0.0, 0.0]
+        """The laser values last formed (y_f, psi_f, y_r, psi_r) [m, rad], as sent."""
+        self.laser_state = [0, 0]
+        """LaserState of the front and rear laser."""
+        # converters
+        self.tau_act = [0.0, 0.0, 0.0, 0.0]
+        """Actual motor torques per wheel [N m] (WHEELS order)."""
+        self.conv_state = [int(ConverterState.READY)] * 4
+        c = cfg.converter
+        self._lag_a = 1.0 - math.exp(-self.period / c.lag_s) if c.lag_s > 0.0 else 1.0
+        self._rate_step = c.rate_limit * self.period if c.rate_limit > 0.0 else _INF
+        self.tau_applied = (0.0, 0.0)
+        # faults
+        self.scenario = tuple(sorted(scenario, key=lambda f: f.at if f.at is not None else 0.0))
+        self._sched: list[Fault] = list(self.scenario)
+        self._sched_i = 0
+        self._commands: collections.deque[Fault] = collections.deque()
+        n = len(TX_FRAMES)
+        self._drop_until = [-_INF] * n
+        self._crc_until = [-_INF] * n
+        self._freeze_until = [-_INF] * n
+        self._stuck_until = [-_INF, -_INF]
+        self._stuck_val = [[0.0, 0.0], [0.0, 0.0]]
+        self._bus_off_until = -_INF
+        self._active_until = -_INF
+        self._next_expiry = _INF
+        self._pending_errors = 0
+        self._pending_bus_off = False
+        self._pending_stall = 0.0
+        self.events: collections.deque[tuple[float, str]] = collections.deque(maxlen=1000)
+        """(loop time, description) of every fault applied or ended (read off the loop)."""
+        self.faults_applied = 0
+        self.command_errors: collections.deque[str] = collections.deque(maxlen=100)
+        """Refused fault commands (messages), newest last."""
+        self.n_command_errors = 0
+        # time keeping
+        self.sim_time = 0.0
+        """Simulated time [s]: one nominal period per cycle."""
+        self.cycles = 0
+        self.overruns = 0
+        """Cycles after which the loop skipped deadlines."""
+        self.lost_periods = 0
+        """Periods skipped by the loop: real time not simulated."""
+        self._t_prev = math.nan  # no previous cycle: the gap test below is False
+        self._last_overrun_t = -_INF
+        self.asymmetric_cycles = 0
+        self._t = 0.0
+        self._t_end = _INF
+        self.plant_state = int(PlantState.RUNNING)
+        self.stats = LoopStats(setup.loop.stats_window, setup.loop.overrun_window, self.period)
+        self.loop: Loop | None = None
+        self._session: Any = None
+        self._decls: list[Any] = []
+        self._lock = threading.Lock()
+
+    # -- lifecycle -----------------------------------------------------------------------
+
+    def open(self, t: float = 0.0) -> None:
+        """Open the bus (and the command session if enabled); raises InitializationError."""
+        self.iface.configure()
+        try:
+            self.iface.activate(t)
+            if self.cfg.command.enabled:
+                self._open_commands()
+        except BaseException:
+            self.close()
+            raise
+
+    def close(self) -> None:
+        """Close the command session and the bus (idempotent)."""
+        for d in self._decls:
+            with contextlib.suppress(Exception):  # already gone with the session
+                d.undeclare()
+        self._decls = []
+        session, self._session = self._session, None
+        if session is not None:
+            session.close()
+        self.iface.cleanup()
+
+    def _open_commands(self) -> None:
+        ch = self.setup.bus.channel
+        self._session = open_session(self.cfg.command.zenoh)
+        s = self._session
+        self._decls.append(s.declare_subscriber(fault_key(ch), self._on_fault_sample))
+        self._decls.append(s.declare_queryable(fault_key(ch), self._on_fault_query))
+        self._decls.append(s.declare_queryable(status_key(ch), self._on_status_query))
+
+    def _command(self, payload: bytes) -> str:
+        where = f"fault command on {fault_key(self.setup.bus.channel)}"
+        try:
+            fault = fault_from_json(payload, where)
+        except RigError as exc:
+            with self._lock:
+                self.command_errors.append(str(exc))
+                self.n_command_errors += 1
+            raise
+        self.inject(fault)
+        return fault.describe()
+
+    def _on_fault_sample(self, sample: Any) -> None:
+        # a refused put is recorded in command_errors: there is no one to answer
+        with contextlib.suppress(RigError):
+            self._command(bytes(sample.payload.to_bytes()))
+
+    def _on_fault_query(self, query: Any) -> None:
+        payload = query.payload
+        try:
+            if payload is None:
+                raise ConfigError("fault command without a payload (a JSON fault object)")
+            answer = {"ok": self._command(bytes(payload.to_bytes()))}
+        except RigError as exc:
+            answer = {"error": str(exc)}
+        query.reply(query.key_expr, json.dumps(answer))
+
+    def _on_status_query(self, query: Any) -> None:
+        query.reply(query.key_expr, json.dumps(self.status().as_dict()))
+
+    def inject(self, fault: Fault) -> None:
+        """Queue ``fault`` (any thread); the loop applies it at its ``at`` or next cycle."""
+        self._commands.append(fault)
+
+    # -- running -------------------------------------------------------------------------
+
+    def run(self, duration_s: float | None = None, max_cycles: int | None = None) -> LoopResult:
+        """Run the fixed-rate loop in this thread until :meth:`request_stop`, ``duration_s``
+        of loop time [s] or ``max_cycles``. Call :meth:`open` first."""
+        self._t_end = _INF if duration_s is None else duration_s
+        self.loop = Loop(self, self.setup.loop, max_cycles=max_cycles, stats=self.stats)
+        return self.loop.run()
+
+    def request_stop(self) -> None:
+        """Ask :meth:`run` to return after the current cycle (any thread)."""
+        self._t_end = -_INF
+        loop = self.loop
+        if loop is not None:
+            loop.request_stop()
+
+    # -- the cycle -----------------------------------------------------------------------
+
+    def read(self, t: float, dt: float) -> None:
+        """Take in frames and faults at loop time ``t`` [s]; count skipped periods."""
+        self._t = t
+        gap = t - self._t_prev
+        if gap > 1.5 * self.period:
+            skipped = round(gap / self.period) - 1
+            self.overruns += 1
+            self.lost_periods += skipped
+            self._last_overrun_t = t
+        self._t_prev = t
+        self.iface.read(t, dt)
+        commands = self._commands
+        while commands:
+            f = commands.popleft()
+            if f.at is None or f.at <= t:
+                self._apply(f, t)
+            else:
+                self._schedule(f)
+        sched = self._sched
+        while self._sched_i < len(sched) and sched[self._sched_i].at <= t:  # type: ignore[operator]
+            self._apply(sched[self._sched_i], t)
+            self._sched_i += 1
+        if t >= self._next_expiry:
+            self._expire(t)
+
+    def update(self, t: float, dt: float) -> None:
+        """Converters, one period of the model, the lasers."""
+        if self._pending_stall > 0.0:
+            time.sleep(self._pending_stall)  # an injected stall: the point is to overrun
+            self._pending_stall = 0.0
+        iface = self.iface
+        cmd = iface.tau
+        c = self.cfg.converter
+        fresh = iface.torque_t is not None and t - iface.torque_t <= c.cmd_timeout_s
+        act = self.tau_act
+        if fresh:
+            state = int(ConverterState.ENABLED)
+            tol = c.asymmetry_tol
+            if abs(cmd[0] + cmd[1]) > tol or abs(cmd[2] + cmd[3]) > tol:
+                self.asymmetric_cycles += 1
+        else:
+            state = int(ConverterState.READY if iface.torque_t is None
+                        else ConverterState.CMD_TIMEOUT)
+        a = self._lag_a
+        rs = self._rate_step
+        cs = self.conv_state
+        for k in range(4):
+            target = cmd[k] if fresh else 0.0
+            step = a * (target - act[k])
+            if step > rs:
+                step = rs
+            elif step < -rs:
+                step = -rs
+            act[k] += step
+            cs[k] = state
+        tau_f = 0.5 * (act[0] - act[1])
+        tau_r = 0.5 * (act[2] - act[3])
+        self.tau_applied = (tau_f, tau_r)
+        x = self._stepper.step(self.x, self.tau_applied)
+        self.cycles += 1
+        self.sim_time = self.cycles * self.period
+        if self.sim_time >= (self._level + 1) * self._ramp_dt and self._level + 1 < len(
+            self.levels
+        ):
+            self._next_level(x)
+        else:
+            self.x = x
+        self._sense(t)
+
+    def _next_level(self, x: NDArray[np.float64]) -> None:
+        """Switch to the next v_R level: omega_ij is kept, so dOmega is re-based."""
+        v_old = self.v_R
+        self._level += 1
+        v_new = self.levels[self._level]
+        x = x.copy()
+        x[8:12] += (v_new - v_old) / self.params.r0
+        self.x = x
+        self.v_R = v_new
+        self._stepper = self._steppers[self._level]
+
+    def _sense(self, t: float) -> None:
+        xl = self.x
+        s = self.cfg.sensor
+        gauss = self._rng.gauss
+        ny, npsi = s.noise_y, s.noise_psi
+        slot = self._delay[self._delay_i]
+        slot[0] = float(xl[0]) + (gauss(0.0, ny) if ny > 0.0 else 0.0)
+        slot[1] = float(xl[2]) + (gauss(0.0, npsi) if npsi > 0.0 else 0.0)
+        slot[2] = float(xl[1]) + (gauss(0.0, ny) if ny > 0.0 else 0.0)
+        slot[3] = float(xl[3]) + (gauss(0.0, npsi) if npsi > 0.0 else 0.0)
+        self._delay_i = (self._delay_i + 1) % len(self._delay)
+        old = self._delay[self._delay_i]  # the oldest: latency_samples periods ago
+        out = self.laser_out
+        qy, qp = self.q_y, self.q_psi
+        for b in (0, 1):
+            y = old[2 * b]
+            psi = old[2 * b + 1]
+            if self._stuck_until[b] > t:
+                y, psi = self._stuck_val[b]
+            y = round(y / qy) * qy
+            psi = round(psi / qp) * qp
+            out[2 * b] = y
+            out[2 * b + 1] = psi
+            self.laser_state[b] = int(
+                LaserState.OUT_OF_RANGE if abs(y) > self.y_max or abs(psi) > self.psi_max
+                else LaserState.OK
+            )
+
+    def write(self, t: float, dt: float) -> None:
+        """Send the frames due at loop time ``t`` [s], minus the dropped ones."""
+        iface = self.iface
+        due = iface.due
+        drop = self._drop_until
+        out = self.laser_out
+        if due("LASER_F", t, dt) and drop[_I_LASER_F] <= t:
+            iface.send_laser("f", out[0], out[1], self.laser_state[0])
+        if due("LASER_R", t, dt) and drop[_I_LASER_R] <= t:
+            iface.send_laser("r", out[2], out[3], self.laser_state[1])
+        omega0 = -self.v_R / self.params.r0
+        x = self.x
+        for k in range(4):
+            i = _I_MOTOR[k]
+            if due(TX_FRAMES[i], t, dt) and drop[i] <= t:
+                iface.send_motor(k, omega0 + float(x[8 + k]), self.tau_act[k],
+                                 self.conv_state[k])
+        if due("ROLLER", t, dt) and drop[_I_ROLLER] <= t:
+            ramping = self._level + 1 < len(self.levels)
+            iface.send_roller(self.v_R, int(RollerState.RAMPING if ramping
+                                            else RollerState.AT_SPEED))
+        degraded = t - self._last_overrun_t < self.cfg.degraded_hold_s
+        self.plant_state = int(PlantState.DEGRADED if degraded else PlantState.RUNNING)
+        if due("PLANT_STATUS", t, dt) and drop[_I_STATUS] <= t:
+            iface.send_status(self.plant_state, self.overruns, self._active_until > t)
+        if self._pending_errors:
+            for _ in range(self._pending_errors):
+                iface.send_error_frame()
+            self._pending_errors = 0
+        if self._pending_bus_off:
+            iface.send_error_frame(bus_off=True)
+            self._pending_bus_off = False
+        if t >= self._t_end:
+            self.request_stop()
+
+    # -- faults (loop thread) ------------------------------------------------------------
+
+    def _schedule(self, fault: Fault) -> None:
+        at = fault.at if fault.at is not None else 0.0
+        sched = self._sched
+        i = self._sched_i
+        while i < len(sched) and (sched[i].at or 0.0) <= at:
+            i += 1
+        sched.insert(i, fault)
+
+    def _until(self, t: float, fault: Fault) -> float:
+        end = t + fault.duration
+        if end > self._active_until:
+            self._active_until = end
+        if end < self._next_expiry:
+            self._next_expiry = end
+        return end
+
+    def _apply(self, fault: Fault, t: float) -> None:
+        kind = fault.kind
+        self.faults_applied += 1
+        self.events.append((t, f"applied: {fault.describe()}"))
+        i = TX_FRAMES.index(fault.frame) if fault.frame is not None else -1
+        if kind is FaultKind.DROP:
+            self._drop_until[i] = max(self._drop_until[i], self._until(t, fault))
+        elif kind is FaultKind.CORRUPT_CRC:
+            self._crc_until[i] = max(self._crc_until[i], self._until(t, fault))
+            self.iface.sender(TX_FRAMES[i]).corrupt_crc = True
+        elif kind is FaultKind.FREEZE_COUNTER:
+            self._freeze_until[i] = max(self._freeze_until[i], self._until(t, fault))
+            self.iface.sender(TX_FRAMES[i]).frozen = True
+        elif kind is FaultKind.STUCK_SENSOR:
+            b = 0 if fault.frame == "LASER_F" else 1
+            if self._stuck_until[b] <= t:  # hold the value it shows now
+                self._stuck_val[b][0] = self.laser_out[2 * b]
+                self._stuck_val[b][1] = self.laser_out[2 * b + 1]
+            self._stuck_until[b] = max(self._stuck_until[b], self._until(t, fault))
+        elif kind is FaultKind.ERROR_BURST:
+            self._pending_errors += fault.count
+            self._until(t, dataclasses.replace(fault, duration=self.period))
+        elif kind is FaultKind.BUS_OFF:
+            self._pending_bus_off = True
+            dur = fault.duration if fault.duration > 0.0 else self.period
+            self._bus_off_until = self._until(t, dataclasses.replace(fault, duration=dur))
+            if fault.duration <= 0.0:
+                self._bus_off_until = -_INF  # no recovery frame
+        elif kind is FaultKind.STALL:
+            self._pending_stall = fault.duration
+            self._until(t, fault)
+        elif kind is FaultKind.CLEAR:
+            self._clear(t)
+
+    def _clear(self, t: float) -> None:
+        n = len(TX_FRAMES)
+        for lst in (self._drop_until, self._crc_until, self._freeze_until):
+            for i in range(n):
+                if lst[i] > t:
+                    lst[i] = t
+        for b in (0, 1):
+            if self._stuck_until[b] > t:
+                self._stuck_until[b] = t
+        if self._bus_off_until > t:
+            self._bus_off_until = t
+        self._active_until = t
+        self._next_expiry = t
+        self._expire(t)
+
+    def _expire(self, t: float) -> None:
+        """End the faults whose time is up; find the next expiry."""
+        nxt = _INF
+        for i, name in enumerate(TX_FRAMES):
+            sender = self.iface.sender(name)
+            u = self._crc_until[i]
+            if u > t:
+                nxt = min(nxt, u)
+            elif sender.corrupt_crc:
+                sender.corrupt_crc = False
+                self.events.append((t, f"ended: corrupt_crc {name}"))
+            u = self._freeze_until[i]
+            if u > t:
+                nxt = min(nxt, u)
+            elif sender.frozen:
+                sender.frozen = False
+                self.events.append((t, f"ended: freeze_counter {name}"))
+            u = self._drop_until[i]
+            if u > t:
+                nxt = min(nxt, u)
+        for u in self._stuck_until:
+            if u > t:
+                nxt = min(nxt, u)
+        if self._bus_off_until > t:
+            nxt = min(nxt, self._bus_off_until)
+        elif self._bus_off_until > -_INF:
+            self._bus_off_until = -_INF
+            self.iface.link.send(error_frame(restarted=True))
+            self.events.append((t, "ended: bus_off (restarted error frame sent)"))
+        if self._active_until > t:
+            nxt = min(nxt, self._active_until)
+        self._next_expiry = nxt
+
+    # -- monitoring ----------------------------------------------------------------------
+
+    @property
+    def fault_active(self) -> bool:
+        """Some fault injection is active (PLANT_STATUS.fault_injection_active)."""
+        return self._active_until > self._t
+
+    def status(self) -> PlantSimStatus:
+        """A snapshot of the simulator (any thread)."""
+        x = self.x
+        cs = self.conv_state
+        return PlantSimStatus(
+            t=self._t,
+            sim_time=self.sim_time,
+            cycles=self.cycles,
+            overruns=self.overruns,
+            lost_periods=self.lost_periods,
+            lost_time_s=self.lost_periods * self.period,
+            plant_state=self.plant_state,
+            v_R=self.v_R,
+            x=tuple(float(v) for v in x),
+            tau_applied=self.tau_applied,
+            conv_state=(cs[0], cs[1], cs[2], cs[3]),
+            torque_frames=self.iface.torque_frames,
+            asymmetric_cycles=self.asymmetric_cycles,
+            fault_active=self.fault_active,
+            faults_applied=self.faults_applied,
+            command_errors=self.n_command_errors,
+        )
+

@@ -13,8 +13,12 @@ zero torque and ``write`` returns ERROR.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from enum import IntEnum
+from typing import Any, cast
+
+import can
 
 from drivers.can_link import BusFactory, CanLink
 from drivers.codec import Codec, SignalRangeError
@@ -37,6 +41,36 @@ RX_FRAMES = (
     "PLANT_STATUS",
 )
 TX_FRAMES = ("TORQUE_CMD", "CTRL_HEARTBEAT")
+
+FrameTap = Callable[[can.Message, bool], None]
+"""Observer of the raw frames: ``tap(msg, sent)``; ``sent`` is False for a frame read
+from the bus (before its E2E check, error frames included), True for a frame sent.
+Called on the thread that calls read/write; it must not block, raise or keep ``msg``
+(the transmit messages are reused)."""
+
+
+class _TapBus:
+    """A bus wrapper that shows every received and successfully sent frame to a tap."""
+
+    def __init__(self, bus: can.BusABC, tap: FrameTap) -> None:
+        self._bus = bus
+        self._tap = tap
+
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        msg = self._bus.recv(timeout)
+        if msg is not None:
+            self._tap(msg, False)
+        return msg
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        self._bus.send(msg, timeout)
+        self._tap(msg, True)
+
+    def shutdown(self) -> None:
+        self._bus.shutdown()
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._bus, name)
 
 
 class CtrlState(IntEnum):
@@ -190,6 +224,9 @@ class RigCanInterface(HardwareInterface[TorqueCommand]):
         """The safety state sent in the heartbeat; set by the safety logic."""
         self.ctrl_overruns = 0
         """Loop overruns sent in the heartbeat (saturates at 65535); set by the loop."""
+        self.frame_tap: FrameTap | None = None
+        """Optional observer of every raw frame in and out (:data:`FrameTap`), e.g. for
+        recording; set it before :meth:`configure`. None (the default) costs nothing."""
         self._reset_data(0.0)
 
     def _reset_data(self, t: float) -> None:
@@ -222,6 +259,8 @@ class RigCanInterface(HardwareInterface[TorqueCommand]):
 
     def on_configure(self) -> None:
         self.link.open()
+        if self.frame_tap is not None and self.link.bus is not None:
+            self.link.bus = cast(can.BusABC, _TapBus(self.link.bus, self.frame_tap))
 
     def on_activate(self, t: float) -> None:
         self._reset_data(t)

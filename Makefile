@@ -17,7 +17,10 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: setup
-	$(BIN)/rig demo
+	$(BIN)/rig eig --plot out/eigenvalues.png --json out/eigenvalues.json
+	$(BIN)/rig sim step --model linear --model nonlinear --v-roller 2 --plot out/step-2ms.png
+	$(BIN)/rig sim step --model linear --model nonlinear --v-roller 6 --plot out/step-6ms.png
+	$(BIN)/rig frf --model nonlinear --v-roller 2 --plot out/frf-2ms.png
 
 lint: setup
 	$(BIN)/ruff check .

@@ -1,0 +1,1 @@
+"""Tests on a real SocketCAN vcan interface (marker ``vcan``); see docs/vcan.md."""

@@ -68,6 +68,8 @@ _I_MOTOR = tuple(TX_FRAMES.index(f"MOTOR_{w}") for w in ("FR", "FL", "RR", "RL")
 _I_ROLLER = TX_FRAMES.index("ROLLER")
 _I_STATUS = TX_FRAMES.index("PLANT_STATUS")
 _INF = math.inf
+_EPS = 1e-9
+"""Time tolerance [s]: loop times are k * period in floats (0.1 + 0.02 > 0.12)."""
 
 
 # -- configuration ---------------------------------------------------------------------
@@ -327,6 +329,8 @@ class PlantSimulator:
         """Actual motor torques per wheel [N m] (WHEELS order)."""
         self.conv_state = [int(ConverterState.READY)] * 4
         c = cfg.converter
+        # 1 ns of slack: loop times are k * period in floats (49 ms + 20 ms > 69 ms)
+        self._cmd_timeout = c.cmd_timeout_s + 1e-9
         self._lag_a = 1.0 - math.exp(-self.period / c.lag_s) if c.lag_s > 0.0 else 1.0
         self._rate_step = c.rate_limit * self.period if c.rate_limit > 0.0 else _INF
         self.tau_applied = (0.0, 0.0)
@@ -471,12 +475,12 @@ class PlantSimulator:
         commands = self._commands
         while commands:
             f = commands.popleft()
-            if f.at is None or f.at <= t:
+            if f.at is None or f.at <= t + _EPS:
                 self._apply(f, t)
             else:
                 self._schedule(f)
         sched = self._sched
-        while self._sched_i < len(sched) and sched[self._sched_i].at <= t:  # type: ignore[operator]
+        while self._sched_i < len(sched) and sched[self._sched_i].at <= t + _EPS:  # type: ignore[operator]
             self._apply(sched[self._sched_i], t)
             self._sched_i += 1
         if t >= self._next_expiry:
@@ -490,7 +494,7 @@ class PlantSimulator:
         iface = self.iface
         cmd = iface.tau
         c = self.cfg.converter
-        fresh = iface.torque_t is not None and t - iface.torque_t <= c.cmd_timeout_s
+        fresh = iface.torque_t is not None and t - iface.torque_t <= self._cmd_timeout
         act = self.tau_act
         if fresh:
             state = int(ConverterState.ENABLED)
@@ -611,7 +615,7 @@ class PlantSimulator:
         sched.insert(i, fault)
 
     def _until(self, t: float, fault: Fault) -> float:
-        end = t + fault.duration
+        end = t + fault.duration - _EPS  # active for t in [at, at + duration)
         if end > self._active_until:
             self._active_until = end
         if end < self._next_expiry:

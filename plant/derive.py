@@ -36,7 +36,7 @@ def mass_and_bias(
 
 
 def generate() -> str:
-    import sympy as sp  # type: ignore[import-untyped]
+    import sympy as sp  # development-only dependency: pip install sympy
 
     t = sp.symbols("t")
     M, m, B, k, g, d, f, Gam = sp.symbols("M m B k g d f Gamma", positive=True)

@@ -302,6 +302,19 @@ def load_rig_config(
     )
 
 
+def load_operator_config(
+    path: str | Path | None = None, overrides: Sequence[str] = ()
+) -> OperatorConfig:
+    """Only the ``[operator]`` table of rig.toml (for ``rig ctl``), with ``operator.*``
+    overrides; other overrides are refused."""
+    p = Path(path) if path is not None else DEFAULT_RIG_TOML
+    bad = [o for o in overrides if not o.strip().startswith("operator.")]
+    if bad:
+        raise ConfigError(f"override(s) {', '.join(map(repr, bad))}: only operator.* applies here")
+    doc = apply_overrides(load_toml(p), overrides)
+    return from_table(OperatorConfig, doc.get("operator", {}), f"{p} [operator]")
+
+
 # ---------------------------------------------------------------------------- handoff
 class LoopCommand:
     """A discrete operator command on its way to the loop, and the loop's answer.

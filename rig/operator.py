@@ -86,14 +86,19 @@ class Answer:
 
 
 def check_reference(
-    cfg: OperatorConfig, current: tuple[float, float], bridge: str, y: object
+    cfg: OperatorConfig,
+    current: tuple[float, float],
+    bridge: str,
+    y: object,
+    relative: bool = False,
 ) -> tuple[bool, str, tuple[float, float]]:
     """Validate a reference command against the range limit.
 
     current: the operator's present reference (y_ref_f, y_ref_r) [m]; bridge: "f", "r"
-    or "both"; y: the requested lateral reference [m]. Returns (accepted, reason, new
-    reference). The slew limit is not a refusal: the loop ramps to the new reference at
-    ``y_ref_rate_m_s`` and the reason says how long that takes.
+    or "both"; y: the requested lateral reference [m], or with ``relative`` the step
+    added to the present one [m]. Returns (accepted, reason, new reference). The slew
+    limit is not a refusal: the loop ramps to the new reference at ``y_ref_rate_m_s``
+    and the reason says how long that takes.
     """
     if bridge not in BRIDGES:
         return False, f"bridge must be one of {', '.join(BRIDGES)}, got {bridge!r}", current
@@ -101,19 +106,22 @@ def check_reference(
         return False, f"y must be a finite number in metres, got {y!r}", current
     y = float(y)
     lim = cfg.y_ref_limit_m
-    names = ("y_ref_f",) if bridge == "f" else ("y_ref_r",) if bridge == "r" else (
-        "y_ref_f", "y_ref_r")
-    if abs(y) > lim:
+    new = (
+        (current[0] + y if relative else y) if bridge in ("f", "both") else current[0],
+        (current[1] + y if relative else y) if bridge in ("r", "both") else current[1],
+    )
+    bad = [
+        f"{name} = {v * 1e3:.3f} mm"
+        for name, v, b in (("y_ref_f", new[0], "f"), ("y_ref_r", new[1], "r"))
+        if bridge in (b, "both") and abs(v) > lim
+    ]
+    if bad:
         return (
             False,
-            f"{' and '.join(names)} = {y * 1e3:.3f} mm is outside the reference range "
+            f"{' and '.join(bad)} would be outside the reference range "
             f"+-{lim * 1e3:.3f} mm (operator.y_ref_limit_m)",
             current,
         )
-    new = (
-        y if bridge in ("f", "both") else current[0],
-        y if bridge in ("r", "both") else current[1],
-    )
     change = max(abs(new[0] - current[0]), abs(new[1] - current[1]))
     rate = cfg.y_ref_rate_m_s
     reason = (
@@ -390,14 +398,15 @@ class OperatorInterface:
 
     def _ref(self, args: Mapping[str, Any]) -> Answer:
         d = self.daemon
-        unknown = sorted(set(args) - {"y", "bridge"})
+        unknown = sorted(set(args) - {"y", "bridge", "relative"})
         if unknown or "y" not in args:
-            return Answer("ref", False, "expected arguments {\"y\": metres, \"bridge\": "
-                          "\"f\"|\"r\"|\"both\"}" + (f"; unknown: {', '.join(unknown)}"
-                                                      if unknown else ""),
+            return Answer("ref", False, 'expected arguments {"y": metres, "bridge": '
+                          '"f"|"r"|"both", "relative": false}'
+                          + (f"; unknown: {', '.join(unknown)}" if unknown else ""),
                           d.state().name, {})
         ok, reason, new = check_reference(
-            self.cfg, d.reference_target, str(args.get("bridge", "both")), args["y"]
+            self.cfg, d.reference_target, str(args.get("bridge", "both")), args["y"],
+            bool(args.get("relative", False)),
         )
         if ok:
             d.set_reference(*new)

@@ -104,8 +104,12 @@ def test_check_reference_range_and_slew() -> None:
     assert ok and new == (0.001, -0.003)
     ok, why, new = check_reference(cfg, (0.001, 0.0), "f", 0.0031)
     assert not ok and new == (0.001, 0.0)
-    assert why == "y_ref_f = 3.100 mm is outside the reference range +-3.000 mm " \
+    assert why == "y_ref_f = 3.100 mm would be outside the reference range +-3.000 mm " \
                   "(operator.y_ref_limit_m)"
+    ok, why, new = check_reference(cfg, (0.001, 0.002), "both", 0.0015, relative=True)
+    assert not ok and why.startswith("y_ref_r = 3.500 mm would be outside")
+    ok, why, new = check_reference(cfg, (0.001, 0.002), "f", 0.0015, relative=True)
+    assert ok and new == (0.0025, 0.002)
     for bad in (float("nan"), float("inf"), "0.001", True, None):
         ok, why, _ = check_reference(cfg, (0.0, 0.0), "both", bad)
         assert not ok and "finite number" in why

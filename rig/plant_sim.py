@@ -55,7 +55,7 @@ from plant.nonlinear import make_rhs
 from plant.params import PlantParams, load_plant_params
 from rig.config import CONFIG_DIR, apply_overrides, bounded, from_table, load_toml
 from rig.errors import ConfigError, RigError
-from rig.faults import Fault, FaultKind, fault_from_json, fault_key, status_key
+from rig.faults import LASER_FRAMES, Fault, FaultKind, fault_from_json, fault_key, status_key
 from rig.loop import Loop, LoopResult
 from rig.loopstats import LoopStats
 from rig.rt import LoopConfig, loop_config_from_doc
@@ -352,7 +352,9 @@ class PlantSimulator:
         self._pending_bus_off = False
         self._pending_stall = 0.0
         self.events: collections.deque[tuple[float, str]] = collections.deque(maxlen=1000)
-        """(loop time, description) of every fault applied or ended (read off the loop)."""
+        """(loop time, description) of the latest faults applied or ended (read off the loop)."""
+        self.n_events = 0
+        """Events appended to :attr:`events` so far (the deque keeps the last 1000)."""
         self.faults_applied = 0
         self.command_errors: collections.deque[str] = collections.deque(maxlen=100)
         """Refused fault commands (messages), newest last."""
@@ -606,6 +608,10 @@ class PlantSimulator:
 
     # -- faults (loop thread) ------------------------------------------------------------
 
+    def _event(self, t: float, text: str) -> None:
+        self.events.append((t, text))
+        self.n_events += 1
+
     def _schedule(self, fault: Fault) -> None:
         at = fault.at if fault.at is not None else 0.0
         sched = self._sched
@@ -625,7 +631,7 @@ class PlantSimulator:
     def _apply(self, fault: Fault, t: float) -> None:
         kind = fault.kind
         self.faults_applied += 1
-        self.events.append((t, f"applied: {fault.describe()}"))
+        self._event(t, f"applied: {fault.describe()}")
         i = TX_FRAMES.index(fault.frame) if fault.frame is not None else -1
         if kind is FaultKind.DROP:
             self._drop_until[i] = max(self._drop_until[i], self._until(t, fault))
@@ -681,25 +687,31 @@ class PlantSimulator:
                 nxt = min(nxt, u)
             elif sender.corrupt_crc:
                 sender.corrupt_crc = False
-                self.events.append((t, f"ended: corrupt_crc {name}"))
+                self._event(t, f"ended: corrupt_crc {name}")
             u = self._freeze_until[i]
             if u > t:
                 nxt = min(nxt, u)
             elif sender.frozen:
                 sender.frozen = False
-                self.events.append((t, f"ended: freeze_counter {name}"))
+                self._event(t, f"ended: freeze_counter {name}")
             u = self._drop_until[i]
             if u > t:
                 nxt = min(nxt, u)
-        for u in self._stuck_until:
+            elif u > -_INF:
+                self._drop_until[i] = -_INF
+                self._event(t, f"ended: drop {name}")
+        for b, u in enumerate(self._stuck_until):
             if u > t:
                 nxt = min(nxt, u)
+            elif u > -_INF:
+                self._stuck_until[b] = -_INF
+                self._event(t, f"ended: stuck_sensor {LASER_FRAMES[b]}")
         if self._bus_off_until > t:
             nxt = min(nxt, self._bus_off_until)
         elif self._bus_off_until > -_INF:
             self._bus_off_until = -_INF
             self.iface.link.send(error_frame(restarted=True))
-            self.events.append((t, "ended: bus_off (restarted error frame sent)"))
+            self._event(t, "ended: bus_off (restarted error frame sent)")
         if self._active_until > t:
             nxt = min(nxt, self._active_until)
         self._next_expiry = nxt

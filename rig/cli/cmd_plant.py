@@ -35,10 +35,11 @@ def _report(sim: Any, last: dict[str, int], quiet: bool) -> None:
     from rig.loopstats import check_warnings
 
     events = list(sim.events)
-    for t, text in events[last["events"]:] if len(events) >= last["events"] else events:
+    n_ev = sim.n_events
+    for t, text in events[len(events) - min(len(events), n_ev - last["events"]):]:
         if not quiet:
             print(f"plant: t={t:.3f} s fault {text}", flush=True)
-    last["events"] = len(events)
+    last["events"] = n_ev
     errors = list(sim.command_errors)
     n_err = sim.n_command_errors
     for text in errors[len(errors) - min(len(errors), n_err - last["errors"]):]:

@@ -1,0 +1,286 @@
+"""The main job: the plant simulator and the daemon as two processes, a demo scenario.
+
+:func:`run_demo` starts ``rig plant`` and ``rig run`` as separate processes (the bus on
+zenoh over loopback by default, on SocketCAN vcan0 when the machine has it), drives
+the scenario through the operator interface exactly as an operator would (enable, step
+the lateral reference, hold, step back, disable), prints progress and state in the
+terminal, stops both processes, and plots the run from the daemon's MCAP recording.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import IO, Any
+
+from rig.errors import OperationError, RigError
+
+RIG = [sys.executable, "-m", "rig.cli"]
+
+
+@dataclass(frozen=True)
+class DemoScenario:
+    """Timing and sizes of the demo [s, m, m/s]."""
+
+    v_R: float = 2.0
+    step_y: float = 0.002
+    settle_s: float = 1.0  # after enable, before the step
+    hold_s: float = 2.5  # after the step
+    back_s: float = 2.0  # after the step back to 0
+    ready_timeout_s: float = 20.0
+
+
+@dataclass(frozen=True)
+class DemoResult:
+    """What the demo leaves behind."""
+
+    recording: Path | None
+    plot: Path | None
+    transitions: tuple[str, ...]
+    settling_s: float | None
+    max_tau: float
+
+
+def vcan_available() -> bool:
+    """True when a SocketCAN interface vcan0 exists and is up."""
+    p = Path("/sys/class/net/vcan0/operstate")
+    return p.exists() and p.read_text().strip() in ("up", "unknown")
+
+
+def _spawn(args: list[str], log: IO[str]) -> subprocess.Popen[str]:
+    # own process group: a Ctrl-C in the terminal goes to the demo, which stops both
+    return subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT, text=True,
+                            start_new_session=True)
+
+
+def _stop(proc: subprocess.Popen[str], name: str, say: Callable[[str], None]) -> int:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(timeout=15.0)
+        except subprocess.TimeoutExpired:
+            say(f"{name} did not stop within 15 s after SIGTERM: killing it")
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(timeout=5.0)
+    return proc.returncode
+
+
+class _Progress:
+    """Newest telemetry from the daemon (written by zenoh's thread, read by the demo)."""
+
+    def __init__(self) -> None:
+        self.latest: dict[str, Any] = {}
+        self.transitions: list[str] = []
+        self._lock = threading.Lock()
+
+    def on_state(self, doc: dict[str, Any]) -> None:
+        with self._lock:
+            self.latest = doc
+
+    def on_transition(self, doc: dict[str, Any]) -> None:
+        with self._lock:
+            self.transitions.append(
+                f"{doc.get('from_state', '?')} -> {doc.get('to_state', '?')}: "
+                f"{doc.get('reason', '')}")
+
+    def snapshot(self) -> dict[str, Any]:
+        with self._lock:
+            return dict(self.latest)
+
+
+def _line(doc: dict[str, Any], phase: str) -> str:
+    def mm(k: str) -> str:
+        v = doc.get(k)
+        return "   --   " if v is None else f"{v * 1e3:+7.3f}"
+
+    return (f"[{phase:<12}] {doc.get('state', '?'):<9} y_ref {mm('y_ref_f')} mm  "
+            f"y_f {mm('y_f')} mm  y_r {mm('y_r')} mm  "
+            f"tau_f {doc.get('tau_f', 0.0):+6.2f}  tau_r {doc.get('tau_r', 0.0):+6.2f} N m  "
+            f"limit {doc.get('torque_limit_Nm', 0.0):4.1f}")
+
+
+def run_demo(out_dir: Path, scenario: DemoScenario, transport: str = "auto",
+             say: Callable[[str], None] = print) -> DemoResult:
+    """Run the main job; returns what it produced. Raises RigError on failure."""
+    from rig.daemon import load_rig_config
+    from rig.operator import OperatorClient
+
+    if transport == "auto":
+        transport = "vcan" if vcan_available() else "zenoh"
+    if transport not in ("zenoh", "vcan"):
+        raise RigError(f"unknown transport {transport!r}; use auto, zenoh or vcan")
+    if transport == "vcan" and not vcan_available():
+        raise RigError("transport vcan: no SocketCAN interface vcan0 is up on this machine")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    bus_set = (["--set", "bus.interface=\"socketcan\"", "--set", "bus.channel=\"vcan0\""]
+               if transport == "vcan" else [])
+    rec_dir = out_dir / "recordings"
+    plant_cmd = [*RIG, "plant", "--quiet", *bus_set,
+                 "--set", f"plant_sim.roller.v_R={scenario.v_R}"]
+    daemon_cmd = [*RIG, "run", *bus_set, "--set", f"recorder.directory=\"{rec_dir}\"",
+                  "--set", "recorder.default_tag=\"demo\""]
+    cfg = load_rig_config(None, [a for a in bus_set if a != "--set"])
+    progress = _Progress()
+    plant_log = (out_dir / "plant.log").open("w")
+    daemon_log = (out_dir / "daemon.log").open("w")
+    say(f"demo: bus on {transport}"
+        + (" (SocketCAN vcan0)" if transport == "vcan" else " (zenoh on loopback)")
+        + f", roller at v_R = {scenario.v_R:g} m/s; logs in {out_dir}/")
+    plant = _spawn(plant_cmd, plant_log)
+    say(f"demo: plant simulator started (pid {plant.pid}): {' '.join(plant_cmd[2:])}")
+    daemon = _spawn(daemon_cmd, daemon_log)
+    say(f"demo: rig daemon started (pid {daemon.pid}): {' '.join(daemon_cmd[2:])}")
+    client: OperatorClient | None = None
+    recording: Path | None = None
+    t0 = time.monotonic()
+    try:
+        client = OperatorClient(cfg.operator)
+        subs = [client.subscribe("telemetry/state", progress.on_state),
+                client.subscribe("events/transition", progress.on_transition)]
+        try:
+            client.wait_for_daemon(scenario.ready_timeout_s)
+        except OperationError as exc:
+            raise RigError(f"{exc}; see {out_dir}/daemon.log") from exc
+        say(f"demo: daemon answering after {time.monotonic() - t0:.1f} s")
+
+        def hold(seconds: float, phase: str) -> None:
+            end = time.monotonic() + seconds
+            while True:
+                for name, log, proc in (("plant simulator", "plant", plant),
+                                        ("daemon", "daemon", daemon)):
+                    if proc.poll() is not None:
+                        raise RigError(f"the {name} exited with status {proc.returncode}; "
+                                       f"see {out_dir}/{log}.log")
+                doc = progress.snapshot()
+                if doc:
+                    say(_line(doc, phase))
+                if time.monotonic() >= end:
+                    return
+                time.sleep(min(0.25, max(0.0, end - time.monotonic())))
+
+        def wait_state(want: str, timeout: float) -> None:
+            end = time.monotonic() + timeout
+            while progress.snapshot().get("state") != want:
+                if time.monotonic() > end:
+                    why = ""
+                    try:
+                        assert client is not None
+                        st = client.status()
+                        why = "; ".join(filter(None, [
+                            st.get("telemetry", {}).get("fault", ""),
+                            *st.get("loop_warnings", [])]))
+                    except OperationError:
+                        pass
+                    raise RigError(f"the daemon did not reach {want} within {timeout:g} s "
+                                   f"(state {progress.snapshot().get('state')}"
+                                   + (f": {why}" if why else "")
+                                   + f"); see {out_dir}/daemon.log")
+                hold(0.25, f"wait {want}")
+
+        def command(name: str, args: dict[str, Any] | None = None) -> None:
+            assert client is not None
+            ans = client.command(name, args)
+            say(f"demo: {name} {args or ''} -> "
+                f"{'accepted' if ans.get('accepted') else 'refused'}: {ans.get('reason', '')}")
+            if not ans.get("accepted"):
+                raise RigError(f"the daemon refused {name}: {ans.get('reason')}")
+
+        status = client.status()
+        rec = status.get("recorder", {})
+        if rec.get("path"):
+            recording = Path(rec["path"])
+        wait_state("READY", scenario.ready_timeout_s)
+        command("enable")
+        hold(scenario.settle_s, "running")
+        command("ref", {"y": scenario.step_y, "bridge": "both"})
+        hold(scenario.hold_s, "step +2 mm" if scenario.step_y == 0.002 else "step")
+        command("ref", {"y": 0.0, "bridge": "both"})
+        hold(scenario.back_s, "step back")
+        command("disable")
+        hold(0.3, "disabled")
+        ans = client.command("record", {"action": "stop"})
+        if ans.get("path"):
+            recording = Path(ans["path"])
+        say(f"demo: recording stopped: {ans.get('reason', '')}")
+        for s in subs:
+            s.undeclare()
+    finally:
+        if client is not None:
+            client.close()
+        rc_d = _stop(daemon, "daemon", say)
+        rc_p = _stop(plant, "plant simulator", say)
+        plant_log.close()
+        daemon_log.close()
+        say(f"demo: daemon exited with {rc_d}, plant simulator with {rc_p}")
+    return _summarise(recording, out_dir, scenario, tuple(progress.transitions), say)
+
+
+def _summarise(recording: Path | None, out_dir: Path, scenario: DemoScenario,
+               transitions: tuple[str, ...], say: Callable[[str], None]) -> DemoResult:
+    import numpy as np
+
+    from rig.logread import load_topic
+
+    if recording is None or not recording.exists():
+        raise RigError("the daemon reported no recording; nothing to plot")
+    laser = load_topic(recording, "/meas/laser")
+    ref = load_topic(recording, "/ref/lateral")
+    tau = load_topic(recording, "/cmd/torque")
+    t0 = int(laser["t_ns"][0])
+    t = (laser["t_ns"] - t0) * 1e-9
+    tr = (ref["t_ns"] - t0) * 1e-9
+    tt = (tau["t_ns"] - t0) * 1e-9
+    # settling after the step: from the first cycle at the full reference
+    settling: float | None = None
+    at_step = np.nonzero(np.abs(ref["y_ref_f"] - scenario.step_y) < 1e-9)[0]
+    if at_step.size:
+        t_step = float(tr[at_step[0]])
+        t_back = float(tr[at_step[-1]])
+        win = (t >= t_step) & (t <= t_back)
+        err = np.maximum(np.abs(laser["y_f"][win] - scenario.step_y),
+                         np.abs(laser["y_r"][win] - scenario.step_y))
+        outside = np.nonzero(err > 0.05 * scenario.step_y)[0]
+        tw = t[win]
+        if outside.size == 0:
+            settling = 0.0
+        elif outside[-1] < tw.size - 1:
+            settling = float(tw[outside[-1] + 1] - t_step)
+    max_tau = float(np.nanmax(np.abs(np.r_[tau["tau_f"], tau["tau_r"]])))
+    plot = out_dir / "demo.png"
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ay, at) = plt.subplots(2, 1, figsize=(10, 7), sharex=True)
+    ay.plot(tr, ref["y_ref_f"] * 1e3, "k--", lw=1.2, label="y_ref (after slew limit)")
+    ay.plot(t, laser["y_f"] * 1e3, label="y_f measured")
+    ay.plot(t, laser["y_r"] * 1e3, label="y_r measured")
+    at.plot(tt, tau["tau_f"], label="tau_f")
+    at.plot(tt, tau["tau_r"], label="tau_r")
+    at.plot(tt, tau["torque_limit"], "grey", ls="--", lw=0.8, label="safety torque limit")
+    ay.set_ylabel("lateral displacement [mm]")
+    at.set_ylabel("torque command [N m]")
+    at.set_xlabel("t [s] since the recording started")
+    ay.set_title(f"Main job: daemon and plant simulator, v_R = {scenario.v_R:g} m/s "
+                 f"({recording.name})")
+    for a in (ay, at):
+        a.grid(True, lw=0.3)
+        a.legend(fontsize=8)
+    fig.savefig(plot, dpi=110)
+    plt.close(fig)
+    for tx in transitions:
+        say(f"demo: transition {tx}")
+    say("demo: step settled within 5 % after "
+        + (f"{settling:.3f} s" if settling is not None else "(did not settle)")
+        + f"; largest torque {max_tau:.2f} N m")
+    say(f"demo: recording {recording} (`rig log info {recording}`), plot {plot}")
+    return DemoResult(recording=recording, plot=plot, transitions=transitions,
+                      settling_s=settling, max_tau=max_tau)

@@ -229,7 +229,9 @@ class PlantSimStatus:
     plant_state: PlantState value; v_R [m/s]; x: the model state (12, plant/nonlinear.py
     order); tau_applied: (tau_f, tau_r) into the model [N m]; conv_state: per wheel;
     torque_frames: valid torque frames; asymmetric_cycles: cycles whose commands were
-    not equal and opposite on a bridge; fault_active; faults_applied; command_errors.
+    not equal and opposite on a bridge; fault_active; faults_applied; command_errors;
+    jacobian_refreshes: how often the integrator rebuilt its Jacobian because a wheel's
+    contact regime changed (each costs about 0.7 ms inside a cycle, plant/integrate.py).
     """
 
     t: float
@@ -248,6 +250,7 @@ class PlantSimStatus:
     fault_active: bool
     faults_applied: int
     command_errors: int
+    jacobian_refreshes: int
 
     def as_dict(self) -> dict[str, Any]:
         """The snapshot as JSON-ready data."""
@@ -744,5 +747,6 @@ class PlantSimulator:
             fault_active=self.fault_active,
             faults_applied=self.faults_applied,
             command_errors=self.n_command_errors,
+            jacobian_refreshes=sum(st.refreshes for st in self._steppers),
         )
 

@@ -614,3 +614,34 @@ def test_fault_commands_and_status_over_zenoh() -> None:
     finally:
         r.close()
 
+
+
+# -- the command line -------------------------------------------------------------------
+
+
+def test_rig_plant_runs_a_scenario_and_reports(capsys: pytest.CaptureFixture[str]) -> None:
+    from rig.cli import main
+
+    ch = f"cli-{uuid.uuid4().hex}"
+    scenario = CONFIG_DIR / "scenarios" / "laser-dropout.toml"
+    status = main(["plant", "--duration", "0.3", "--faults", str(scenario),
+                   "--set", 'bus.interface="virtual"', "--set", f'bus.channel="{ch}"',
+                   "--set", "plant_sim.command.enabled=false"])
+    out = capsys.readouterr().out
+    assert status == 0
+    assert "3 scheduled fault(s), no command session" in out
+    assert "plant: stopped after" in out and "simulated 0." in out
+
+
+def test_rig_plant_refuses_bad_input(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from rig.cli import main
+
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[[fault]]\nat = 1\nfault = "drop"\nduration = 1\n')
+    assert main(["plant", "--faults", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and "fault 'drop' needs 'frame'" in err
+    assert main(["plant", "--duration", "-1"]) == 2
+    assert "--duration must be > 0 s" in capsys.readouterr().err
+    assert main(["plant", "--set", "plant_sim.roller.v_R=100"]) == 2
+    assert "'v_R' = 100.0 m/s is out of range" in capsys.readouterr().err

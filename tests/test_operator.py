@@ -19,7 +19,8 @@ import pytest
 from test_daemon import FakePlant, make_config
 
 from drivers.zenoh_session import ZenohSessionConfig
-from rig.daemon import Daemon, OperatorConfig
+from rig import logread
+from rig.daemon import TOPIC_LOOP_STATS, TOPIC_OPERATOR, Daemon, OperatorConfig
 from rig.errors import OperationError
 from rig.operator import OperatorClient, OperatorInterface, check_reference
 
@@ -145,8 +146,15 @@ def test_commands_round_trip_over_zenoh(live: Live) -> None:
     a = live.cmd("disable")
     assert not a["accepted"] and a["reason"].startswith("not running (state READY)")
 
+    time.sleep(0.3)  # at least one loop-statistics period (0.2 s here)
     a = live.cmd("record", action="stop")
     assert a["accepted"] and "recording stopped" in a["reason"], a
+    counts = {c.topic: c.count for c in logread.read_info(a["path"]).channels}
+    assert counts[TOPIC_OPERATOR] == 8  # every command answered before the stop
+    assert counts[TOPIC_LOOP_STATS] >= 1
+    ops = [m.data for m in logread.iter_messages(a["path"], TOPIC_OPERATOR)]
+    assert ops[0] == {"command": "enable", "arguments": "{}", "accepted": True,
+                      "reason": "enable requested by the operator"}
     a = live.cmd("record", action="stop")
     assert not a["accepted"] and a["reason"].startswith("not recording")
     a = live.cmd("record", action="start", tag="op-test")

@@ -1,0 +1,615 @@
+"""Log replay: re-run the controller on a recording, and play its CAN frames onto a bus.
+
+Controller replay (``rig replay LOG.mcap``, docs/logging.md "Replay"). The daemon
+records, every cycle and with the same log time, the controller's inputs and outputs
+(rig/daemon.py, docs/logging.md "The daemon's channels"):
+
+* ``/meas/laser``   y_f, psi_f, y_r, psi_r: the measurement given to the controller;
+* ``/ref/lateral``  y_ref_f, y_ref_r: the reference after the slew limit;
+* ``/rig/state``    controller_active: the enable flag;
+* ``/cmd/torque``   tau_f, tau_r (the torque sent: the controller's output, zero while
+  inactive) and torque_limit (the safety limit given to the controller);
+* ``/ctrl/cascade`` the controller's internals per bridge (integrator, filtered yaw
+  rate, validity, ...), used to reconstruct the state of a log that starts mid-run.
+
+:func:`load_replay_log` joins these on their log time (one row per cycle) and reads the
+controller parameters from the resolved configuration inside the log (attachment
+``config.json``). :func:`replay` steps control/cascade.py ``step`` cycle by cycle over
+the rows and compares the torques with the logged ones using ``==``: the controller is
+deterministic bit for bit and JSON round-trips floats exactly, so with the log's own
+parameters the difference is exactly zero.
+
+The controller state at the start of the log:
+
+* if the log starts at the daemon's start, the state was :data:`RESET_STATE`; this is
+  recognised by replaying the first cycles (up to the first cycle in which both bridges
+  had a valid measurement) from the reset state with the log's parameters: if the
+  replayed internals (torque, integrator, filtered yaw rate, validity) equal the logged
+  ones exactly, the replay starts from the reset state at the first cycle;
+* otherwise (a recording started by the operator mid-run) the state is reconstructed
+  at the first cycle j in which both bridges were valid: ``psi_prev`` = psi[j],
+  ``derivative`` = the logged filtered yaw rate of cycle j, ``enabled`` = the enable
+  flag of cycle j, ``primed`` = true and ``integrator`` = the integrator logged in
+  cycle j+1 (the value the controller carried into it whenever the value matters: it
+  is used only when cycles j and j+1 are both enabled and valid, and then logged as
+  it is). The comparison starts at cycle j+1; the cycles before are reported as
+  excluded.
+
+A cycle missing from some of the five channels (the recorder dropped a message: its
+queue was full) breaks the chain of states; the replay then re-seeds the state from
+the log in the same way after the gap and excludes the cycles in between.
+
+Bus replay (``rig replay LOG.mcap --to-bus``): :func:`play_frames` sends the recorded
+raw frames (``rig.CanFrame`` channels, rx, tx or both) onto a python-can bus with their
+original relative timing (scaled by ``speed``), as can-utils' canplayer does.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import time
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import can
+import numpy as np
+import numpy.typing as npt
+
+from control.cascade import (
+    RESET_STATE,
+    BridgeState,
+    CascadeState,
+    ControllerParams,
+    params_from_document,
+    step,
+)
+from rig import logread
+from rig.errors import ConfigError, LogFormatError
+from rig.signals import LaserMeasurement, LateralReference
+
+TOPIC_LASER = "/meas/laser"
+TOPIC_REFERENCE = "/ref/lateral"
+TOPIC_STATE = "/rig/state"
+TOPIC_TORQUE = "/cmd/torque"
+TOPIC_CASCADE = "/ctrl/cascade"
+
+REQUIRED: dict[str, tuple[str, ...]] = {
+    TOPIC_LASER: ("y_f", "psi_f", "y_r", "psi_r"),
+    TOPIC_REFERENCE: ("y_ref_f", "y_ref_r"),
+    TOPIC_STATE: ("controller_active",),
+    TOPIC_TORQUE: ("tau_f", "tau_r", "torque_limit"),
+    TOPIC_CASCADE: ("integrator_f", "derivative_f", "valid_f",
+                    "integrator_r", "derivative_r", "valid_r"),
+}
+"""Channel -> the fields replay needs."""
+
+Array = npt.NDArray[np.float64]
+
+
+# ---------------------------------------------------------------------------- loading
+@dataclass(frozen=True)
+class ReplayLog:
+    """A recording's controller inputs and outputs, one row per cycle.
+
+    t_ns: log time of each cycle [ns] (the daemon's deadline on the monotonic clock).
+    y_f, psi_f, y_r, psi_r: measurement [m, rad] (NaN where the log has null).
+    y_ref_f, y_ref_r: reference after the slew limit [m].
+    torque_limit: the safety torque limit [N m]; enabled: the controller's enable flag.
+    tau_f, tau_r: the logged torque commands [N m].
+    integrator_f/_r [rad], derivative_f/_r [rad/s], valid_f/_r: logged internals.
+    gap_before: True where one or more cycles are missing before this row (a message of
+        this cycle or of one before it is in some of the channels but not all).
+    params: the controller parameters of the recording (its resolved configuration).
+    config: the resolved configuration document stored in the log.
+    path: the file; dropped: the recorder's queue drops (None if unknown).
+    """
+
+    path: str
+    t_ns: npt.NDArray[np.int64]
+    y_f: Array
+    psi_f: Array
+    y_r: Array
+    psi_r: Array
+    y_ref_f: Array
+    y_ref_r: Array
+    torque_limit: Array
+    enabled: npt.NDArray[np.bool_]
+    tau_f: Array
+    tau_r: Array
+    integrator_f: Array
+    derivative_f: Array
+    valid_f: npt.NDArray[np.bool_]
+    integrator_r: Array
+    derivative_r: Array
+    valid_r: npt.NDArray[np.bool_]
+    gap_before: npt.NDArray[np.bool_]
+    params: ControllerParams
+    config: dict[str, Any]
+    dropped: int | None
+
+    @property
+    def cycles(self) -> int:
+        """Number of rows (cycles present in every needed channel)."""
+        return int(self.t_ns.size)
+
+    @property
+    def duration_s(self) -> float:
+        """Log time from the first to the last cycle [s]."""
+        return float(self.t_ns[-1] - self.t_ns[0]) * 1e-9 if self.cycles else 0.0
+
+
+def params_from_log_config(config: dict[str, Any], where: str) -> ControllerParams:
+    """The controller parameters from a resolved configuration document (its
+    ``controller`` table, as rig/daemon.py RigConfig.document() writes it)."""
+    table = config.get("controller")
+    if not isinstance(table, dict):
+        raise LogFormatError(f"{where}: the stored configuration has no 'controller' table")
+    try:
+        return params_from_document({"controller": dict(table)}, f"{where} config.json")
+    except ConfigError as exc:
+        raise LogFormatError(str(exc)) from exc
+
+
+def load_replay_log(path: str | Path) -> ReplayLog:
+    """Read what :func:`replay` needs from a recording (works on killed recordings).
+
+    Raises :class:`LogFormatError` naming the missing channel(s), field or attachment.
+    """
+    p = Path(path)
+    info = logread.read_info(p)
+    topics = {c.topic: c for c in info.channels}
+    missing = [t for t in REQUIRED if t not in topics]
+    if missing:
+        raise LogFormatError(
+            f"{p}: cannot replay the controller: missing channel(s) {', '.join(missing)} "
+            f"(the daemon records them every cycle; this log has "
+            f"{', '.join(sorted(topics)) or 'no channels'})"
+        )
+    for topic, names in REQUIRED.items():
+        absent = [f for f in names if f not in topics[topic].fields]
+        if absent:
+            raise LogFormatError(f"{p}: channel {topic} has no field(s) {', '.join(absent)}")
+    empty = [t for t in REQUIRED if topics[t].count == 0]
+    if empty:
+        raise LogFormatError(f"{p}: channel(s) {', '.join(empty)} hold no message")
+    try:
+        config = json.loads(logread.read_attachment(p, "config.json"))
+    except ValueError as exc:
+        raise LogFormatError(f"{p}: attachment config.json is not JSON: {exc}") from exc
+    if not isinstance(config, dict):
+        raise LogFormatError(f"{p}: attachment config.json is not a JSON object")
+    params = params_from_log_config(config, str(p))
+
+    columns: dict[str, dict[str, list[Any]]] = {t: {"t_ns": []} for t in REQUIRED}
+    for t, names in REQUIRED.items():
+        for f in names:
+            columns[t][f] = []
+    for m in logread.iter_messages(p):
+        cols = columns.get(m.topic)
+        if cols is None:
+            continue
+        cols["t_ns"].append(m.log_time_ns)
+        data = m.data
+        for f, lst in cols.items():
+            if f != "t_ns":
+                lst.append(data.get(f))
+    return _join(p, columns, params, config, info.drops)
+
+
+def _floats(values: list[Any]) -> Array:
+    return np.asarray([math.nan if v is None else float(v) for v in values], dtype=np.float64)
+
+
+def _join(path: Path, columns: dict[str, dict[str, list[Any]]], params: ControllerParams,
+          config: dict[str, Any], dropped: int | None) -> ReplayLog:
+    """One row per log time present in every channel; mark gaps."""
+    times = {t: np.asarray(c["t_ns"], dtype=np.int64) for t, c in columns.items()}
+    for topic, tt in times.items():
+        if tt.size > 1 and np.any(np.diff(tt) <= 0):
+            raise LogFormatError(
+                f"{path}: channel {topic} has more than one message per cycle or is out of "
+                "order; replay needs one message per cycle"
+            )
+    union = np.unique(np.concatenate(list(times.values())))
+    common = union
+    for tt in times.values():
+        common = np.intersect1d(common, tt, assume_unique=True)
+    if common.size == 0:
+        raise LogFormatError(f"{path}: no cycle is present in every channel {', '.join(REQUIRED)}")
+    # A gap before row i: some cycle between row i-1 and row i is in the union only.
+    pos = np.searchsorted(union, common)
+    gap = np.zeros(common.size, dtype=bool)
+    gap[1:] = np.diff(pos) > 1
+    picked: dict[str, npt.NDArray[np.int64]] = {
+        t: np.searchsorted(tt, common) for t, tt in times.items()
+    }
+
+    def col(topic: str, name: str) -> list[Any]:
+        values = columns[topic][name]
+        return [values[i] for i in picked[topic]]
+
+    def flags(topic: str, name: str) -> npt.NDArray[np.bool_]:
+        return np.asarray([bool(v) for v in col(topic, name)], dtype=bool)
+
+    return ReplayLog(
+        path=str(path),
+        t_ns=common,
+        y_f=_floats(col(TOPIC_LASER, "y_f")),
+        psi_f=_floats(col(TOPIC_LASER, "psi_f")),
+        y_r=_floats(col(TOPIC_LASER, "y_r")),
+        psi_r=_floats(col(TOPIC_LASER, "psi_r")),
+        y_ref_f=_floats(col(TOPIC_REFERENCE, "y_ref_f")),
+        y_ref_r=_floats(col(TOPIC_REFERENCE, "y_ref_r")),
+        torque_limit=_floats(col(TOPIC_TORQUE, "torque_limit")),
+        enabled=flags(TOPIC_STATE, "controller_active"),
+        tau_f=_floats(col(TOPIC_TORQUE, "tau_f")),
+        tau_r=_floats(col(TOPIC_TORQUE, "tau_r")),
+        integrator_f=_floats(col(TOPIC_CASCADE, "integrator_f")),
+        derivative_f=_floats(col(TOPIC_CASCADE, "derivative_f")),
+        valid_f=flags(TOPIC_CASCADE, "valid_f"),
+        integrator_r=_floats(col(TOPIC_CASCADE, "integrator_r")),
+        derivative_r=_floats(col(TOPIC_CASCADE, "derivative_r")),
+        valid_r=flags(TOPIC_CASCADE, "valid_r"),
+        gap_before=gap,
+        params=params,
+        config=config,
+        dropped=dropped,
+    )
+
+
+# ---------------------------------------------------------------------------- replay
+@dataclass(frozen=True)
+class BridgeDiff:
+    """Replayed minus logged torque of one bridge over the compared cycles.
+
+    max_abs [N m], rms [N m], first_diverging: row index of the first cycle whose
+    torques differ (``!=``), None if none; differing: how many cycles differ.
+    """
+
+    max_abs: float
+    rms: float
+    first_diverging: int | None
+    differing: int
+
+
+@dataclass(frozen=True)
+class ReplayResult:
+    """The outcome of :func:`replay`.
+
+    tau_f, tau_r: replayed torques per row [N m] (NaN on excluded rows).
+    compared: True on the rows compared with the log.
+    start: "reset" (replayed from the reset state at row 0) or "reconstructed" (state
+        rebuilt from the log's internals at row ``start_row`` - 1).
+    start_row: the first compared row; segments: the (first, end) rows of each
+        stretch replayed without a break.
+    front, rear: the differences per bridge. wall_s: time spent stepping [s].
+    """
+
+    log: ReplayLog
+    params: ControllerParams
+    tau_f: Array
+    tau_r: Array
+    compared: npt.NDArray[np.bool_]
+    start: str
+    start_row: int
+    segments: tuple[tuple[int, int], ...]
+    front: BridgeDiff
+    rear: BridgeDiff
+    wall_s: float
+
+    @property
+    def exact(self) -> bool:
+        """True when every compared torque equals the logged one (``==``)."""
+        return self.front.differing == 0 and self.rear.differing == 0
+
+    @property
+    def first_diverging(self) -> int | None:
+        """Row of the first cycle where either bridge differs (None if none)."""
+        rows = [r for r in (self.front.first_diverging, self.rear.first_diverging)
+                if r is not None]
+        return min(rows) if rows else None
+
+    @property
+    def n_compared(self) -> int:
+        return int(self.compared.sum())
+
+    def summary(self) -> str:
+        """One line: compared cycles, start, max abs / RMS per bridge, first divergence."""
+        k = self.first_diverging
+        where = "none" if k is None else (
+            f"cycle {k} (t = {self.time_s(k):.6f} s: logged tau_f {self.log.tau_f[k]!r} "
+            f"tau_r {self.log.tau_r[k]!r}, replayed {self.tau_f[k]!r} {self.tau_r[k]!r})"
+        )
+        return (
+            f"{self.n_compared} of {self.log.cycles} cycles compared (start: {self.start}"
+            f" at cycle {self.start_row}); tau_f max |diff| {self.front.max_abs:.3g} N m, "
+            f"RMS {self.front.rms:.3g} N m; tau_r max |diff| {self.rear.max_abs:.3g} N m, "
+            f"RMS {self.rear.rms:.3g} N m; first diverging: {where}"
+        )
+
+    def time_s(self, row: int) -> float:
+        """Time of ``row`` since the log's first cycle [s]."""
+        return float(self.log.t_ns[row] - self.log.t_ns[0]) * 1e-9
+
+    def as_dict(self) -> dict[str, Any]:
+        """A JSON-able report (no per-cycle arrays)."""
+        def bridge(b: BridgeDiff) -> dict[str, Any]:
+            return dataclasses.asdict(b)
+
+        return {
+            "log": self.log.path,
+            "cycles": self.log.cycles,
+            "duration_s": self.log.duration_s,
+            "compared": self.n_compared,
+            "start": self.start,
+            "start_cycle": self.start_row,
+            "segments": [list(s) for s in self.segments],
+            "exact": self.exact,
+            "first_diverging_cycle": self.first_diverging,
+            "first_diverging_t_s": (None if self.first_diverging is None
+                                    else self.time_s(self.first_diverging)),
+            "tau_f": bridge(self.front),
+            "tau_r": bridge(self.rear),
+            "params": {f.name: getattr(self.params, f.name)
+                       for f in dataclasses.fields(self.params) if f.init},
+            "recorder_dropped": self.log.dropped,
+            "replay_wall_s": self.wall_s,
+        }
+
+
+def _segments(log: ReplayLog) -> list[tuple[int, int]]:
+    """Stretches of consecutive rows without a gap: [(first, end), ...]."""
+    starts = [0, *(int(i) for i in np.flatnonzero(log.gap_before))]
+    ends = [*starts[1:], log.cycles]
+    return list(zip(starts, ends, strict=True))
+
+
+def _first_valid(log: ReplayLog, first: int, end: int) -> int | None:
+    both = log.valid_f[first:end] & log.valid_r[first:end]
+    idx = np.flatnonzero(both)
+    return first + int(idx[0]) if idx.size else None
+
+
+def reconstruct_state(log: ReplayLog, j: int) -> CascadeState:
+    """The controller state after row ``j`` (both bridges valid there) and before row
+    j+1, from the logged internals (module docstring); needs row j+1."""
+    en = bool(log.enabled[j])
+    front = BridgeState(float(log.integrator_f[j + 1]), float(log.psi_f[j]),
+                        float(log.derivative_f[j]), en, True)
+    rear = BridgeState(float(log.integrator_r[j + 1]), float(log.psi_r[j]),
+                       float(log.derivative_r[j]), en, True)
+    return CascadeState(front, rear)
+
+
+def _starts_at_reset(log: ReplayLog, end: int) -> bool:
+    """True if replaying rows 0..end-1 from the reset state with the log's parameters
+    reproduces the logged torques and internals exactly."""
+    p = log.params
+    s = RESET_STATE
+    for k in range(end):
+        s, out = step(
+            p, s,
+            LaserMeasurement(float(log.y_f[k]), float(log.psi_f[k]),
+                             float(log.y_r[k]), float(log.psi_r[k])),
+            LateralReference(float(log.y_ref_f[k]), float(log.y_ref_r[k])),
+            float(log.torque_limit[k]), bool(log.enabled[k]),
+        )
+        f, r = out.front, out.rear
+        if not (f.tau == log.tau_f[k] and r.tau == log.tau_r[k]
+                and f.valid == log.valid_f[k] and r.valid == log.valid_r[k]
+                and _same(f.integrator, log.integrator_f[k])
+                and _same(r.integrator, log.integrator_r[k])
+                and _same(f.derivative, log.derivative_f[k])
+                and _same(r.derivative, log.derivative_r[k])):
+            return False
+    return True
+
+
+def _same(a: float, b: float) -> bool:
+    return a == b or (a != a and b != b)
+
+
+def _run(p: ControllerParams, s: CascadeState, log: ReplayLog, first: int, end: int,
+         tau_f: list[float], tau_r: list[float]) -> None:
+    """Step the controller over rows first..end-1, writing the torques in place."""
+    y_f = log.y_f.tolist()
+    psi_f = log.psi_f.tolist()
+    y_r = log.y_r.tolist()
+    psi_r = log.psi_r.tolist()
+    ref_f = log.y_ref_f.tolist()
+    ref_r = log.y_ref_r.tolist()
+    lim = log.torque_limit.tolist()
+    en = log.enabled.tolist()
+    for k in range(first, end):
+        s, out = step(p, s, LaserMeasurement(y_f[k], psi_f[k], y_r[k], psi_r[k]),
+                      LateralReference(ref_f[k], ref_r[k]), lim[k], en[k])
+        cmd = out.command
+        tau_f[k] = cmd.tau_f
+        tau_r[k] = cmd.tau_r
+
+
+def _diff(got: Array, want: Array, mask: npt.NDArray[np.bool_]) -> BridgeDiff:
+    d = np.where(mask, got - want, 0.0)
+    differs = mask & (got != want)
+    n = int(mask.sum())
+    idx = np.flatnonzero(differs)
+    return BridgeDiff(
+        max_abs=float(np.max(np.abs(d))) if n else 0.0,
+        rms=float(np.sqrt(np.sum(d * d) / n)) if n else 0.0,
+        first_diverging=int(idx[0]) if idx.size else None,
+        differing=int(idx.size),
+    )
+
+
+def replay(log: ReplayLog, params: ControllerParams | None = None) -> ReplayResult:
+    """Re-run the controller over ``log`` with ``params`` (default: the log's own) and
+    compare the torques with the logged ones. How the start state is found and how gaps
+    are handled: module docstring. Raises :class:`LogFormatError` when no stretch of the
+    log has a valid cycle followed by another (nothing can be replayed)."""
+    p = params if params is not None else log.params
+    n = log.cycles
+    tau_f = [math.nan] * n
+    tau_r = [math.nan] * n
+    compared = np.zeros(n, dtype=bool)
+    start = ""
+    start_row = -1
+    done: list[tuple[int, int]] = []
+    t0 = time.perf_counter()
+    for i, (first, end) in enumerate(_segments(log)):
+        j = _first_valid(log, first, end)
+        if i == 0 and _starts_at_reset(log, end if j is None else j + 1):
+            state, begin = RESET_STATE, 0
+            start = "reset"
+        elif j is not None and j + 1 < end:
+            state, begin = reconstruct_state(log, j), j + 1
+            start = start or "reconstructed"
+        else:
+            continue
+        _run(p, state, log, begin, end, tau_f, tau_r)
+        compared[begin:end] = True
+        done.append((begin, end))
+        if start_row < 0:
+            start_row = begin
+    wall = time.perf_counter() - t0
+    if not done:
+        raise LogFormatError(
+            f"{log.path}: nothing to replay: no cycle with a valid measurement on both "
+            "bridges followed by another cycle"
+        )
+    got_f = np.asarray(tau_f, dtype=np.float64)
+    got_r = np.asarray(tau_r, dtype=np.float64)
+    return ReplayResult(
+        log=log, params=p, tau_f=got_f, tau_r=got_r, compared=compared, start=start,
+        start_row=start_row, segments=tuple(done),
+        front=_diff(got_f, log.tau_f, compared), rear=_diff(got_r, log.tau_r, compared),
+        wall_s=wall,
+    )
+
+
+def load_params_file(path: str | Path) -> ControllerParams:
+    """A control.toml-style file (table ``[controller]``), as ``--config`` takes it."""
+    from control.cascade import load_controller_params
+
+    return load_controller_params(path)
+
+
+def plot_torques(results: Sequence[tuple[str, ReplayResult]], path: str | Path) -> None:
+    """Plot the logged torques and each replay's torques over time (one panel per bridge)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    log = results[0][1].log
+    t = (log.t_ns - log.t_ns[0]) * 1e-9
+    fig, axes = plt.subplots(2, 1, sharex=True, figsize=(9, 6))
+    for ax, name, logged, attr in ((axes[0], "tau_f", log.tau_f, "tau_f"),
+                                   (axes[1], "tau_r", log.tau_r, "tau_r")):
+        ax.plot(t, logged, color="k", lw=1.5, label="logged")
+        for label, res in results:
+            ax.plot(t, getattr(res, attr), lw=1.0, ls="--", label=label)
+        ax.set_ylabel(f"{name} [N m]")
+        ax.grid(True, alpha=0.3)
+        ax.legend(loc="best", fontsize=8)
+    axes[1].set_xlabel("time since the log's first cycle [s]")
+    fig.suptitle(f"replay of {Path(log.path).name}")
+    fig.tight_layout()
+    out = Path(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+
+
+# ---------------------------------------------------------------------------- to the bus
+@dataclass(frozen=True)
+class PlayResult:
+    """What :func:`play_frames` sent: frames, their log-time span [s], the wall time [s]
+    the playback took and the largest lateness of a send against its schedule [s]."""
+
+    frames: int
+    span_s: float
+    wall_s: float
+    max_late_s: float
+
+
+def _message(f: logread.CanFrameRecord) -> can.Message:
+    return can.Message(
+        timestamp=f.t_ns * 1e-9,
+        arbitration_id=f.can_id,
+        is_extended_id=f.is_extended,
+        is_error_frame=f.is_error,
+        is_fd=f.is_fd,
+        bitrate_switch=f.bitrate_switch,
+        error_state_indicator=f.error_state_indicator,
+        dlc=f.dlc,
+        data=f.data,
+    )
+
+
+def recorded_frames(path: str | Path, direction: str = "both") -> list[logread.CanFrameRecord]:
+    """The recording's CAN frames of ``direction`` (rx, tx or both), in log-time order
+    (file order within one log time)."""
+    if direction not in ("rx", "tx", "both"):
+        raise ConfigError(f"direction must be rx, tx or both, got {direction!r}")
+    frames = [f for f in logread.iter_frames(path)
+              if direction == "both" or f.direction == direction]
+    if not frames:
+        raise LogFormatError(f"{path}: no {direction} CAN frames to play"
+                             if direction != "both" else f"{path}: no CAN frames to play")
+    frames.sort(key=lambda f: f.t_ns)  # stable: file order within one log time
+    return frames
+
+
+def play_frames(
+    frames: Iterable[logread.CanFrameRecord],
+    bus: can.BusABC,
+    speed: float = 1.0,
+    *,
+    clock: Callable[[], float] = time.perf_counter,
+    sleep: Callable[[float], None] = time.sleep,
+    spin_s: float = 0.0005,
+    should_stop: Callable[[], bool] = lambda: False,
+) -> PlayResult:
+    """Send ``frames`` on ``bus`` keeping their relative log-time spacing divided by
+    ``speed`` (2.0 = twice as fast), as canplayer does. Frames are scheduled against
+    the first frame's time, so timing errors do not accumulate; each send sleeps to
+    ``spin_s`` before its time and spins the rest. ``should_stop`` is polled between
+    frames (SIGINT handling)."""
+    if not speed > 0.0 or math.isinf(speed):
+        raise ConfigError(f"--speed must be a finite number > 0, got {speed}")
+    sent = 0
+    t0_log = 0
+    last_log = 0
+    start = clock()
+    max_late = 0.0
+    for f in frames:
+        if should_stop():
+            break
+        if sent == 0:
+            t0_log = f.t_ns
+            start = clock()
+        due = start + (f.t_ns - t0_log) * 1e-9 / speed
+        now = clock()
+        if due - now > spin_s:
+            sleep(due - now - spin_s)
+        now = clock()
+        while now < due:
+            now = clock()
+        late = now - due
+        if late > max_late:
+            max_late = late
+        try:
+            bus.send(_message(f))
+        except can.CanError as exc:
+            from rig.errors import OperationError
+
+            raise OperationError(f"sending frame {sent} (id 0x{f.can_id:X}) failed: {exc}") \
+                from exc
+        sent += 1
+        last_log = f.t_ns
+    return PlayResult(sent, (last_log - t0_log) * 1e-9 if sent else 0.0, clock() - start,
+                      max_late)

@@ -324,3 +324,33 @@ def test_rig_and_plant_over_socketcan_vcan0() -> None:
     finally:
         rig.cleanup()
         plant.cleanup()
+
+
+def test_can_fd_configuration_carries_the_same_protocol() -> None:
+    """With [bus] fd = true every frame goes out as CAN FD (with bit-rate switch) and the
+    pair works unchanged: the DBC's classic payloads fit FD frames as they are."""
+    cfg = BusConfig(interface="virtual", channel=f"test-{uuid.uuid4().hex}", fd=True)
+    spy = can.Bus(interface="virtual", channel=cfg.channel)
+    rig = RigCanInterface(cfg, CODEC)
+    plant = PlantCanInterface(cfg.for_plant(), CODEC)
+    try:
+        for itf in (rig, plant):
+            itf.configure()
+            itf.activate(0.0)
+        for k in range(3):
+            _step(rig, plant, k)
+            assert rig.write(k * DT, DT, TorqueCommand(1.25, -0.5)) is ReturnType.OK
+        plant.read(3 * DT, DT)
+        assert plant.tau == pytest.approx((1.25, -1.25, -0.5, 0.5))
+        assert rig.laser is not None
+        assert rig.laser.y_f == pytest.approx(1.234e-3, abs=1.01e-6)
+        seen = []
+        while (msg := spy.recv(timeout=0)) is not None:
+            seen.append(msg)
+        assert seen and all(m.is_fd and m.bitrate_switch for m in seen)
+        assert {m.arbitration_id for m in seen} >= {CODEC.frame("TORQUE_CMD").frame_id,
+                                                     CODEC.frame("LASER_F").frame_id}
+    finally:
+        rig.cleanup()
+        plant.cleanup()
+        spy.shutdown()

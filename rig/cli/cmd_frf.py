@@ -27,9 +27,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--control-config", help="controller TOML (default config/control.toml)")
     p.add_argument("--json", metavar="FILE", help="write f, magnitude, phase, coherence")
     p.add_argument("--plot", metavar="FILE.png", help="write the Bode plot")
+    p.add_argument("--log", type=Path, metavar="LOG.mcap",
+                   help="estimate from a recording instead of a simulation: logged torque "
+                        "command tau_f (/cmd/torque) -> measured y_f (/meas/laser)")
+    p.add_argument("--excitation", metavar="TOPIC.FIELD",
+                   help="with --log: the logged excitation r (e.g. /cmd/excitation.tau_f); "
+                        "default that channel if the log has it, else H1 = S_uy/S_uu")
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.log is not None:
+        return _from_log(args)
     from control.cascade import load_controller_params
     from plant.closedloop import simulate
     from plant.frf import Frf, chirp, estimate_frf, model_frf
@@ -80,5 +88,88 @@ def run(args: argparse.Namespace) -> int:
 
         plot_frf(estimates, args.plot, f"tau_f -> y_f at v_R = {args.v_roller:g} m/s "
                  "(chirp in closed loop)", reference=ref)
+        print(f"wrote {args.plot}")
+    return 0
+
+
+DEFAULT_EXCITATION = ("/cmd/excitation", "tau_f")
+"""The excitation channel and field ``--log`` uses when present (an added chirp torque)."""
+
+
+def _from_log(args: argparse.Namespace) -> int:
+    """``rig frf --log``: tau_f -> y_f from a recording (docs/logging.md, Replay)."""
+    from plant.frf import Frf, estimate_frf
+    from rig import logread
+    from rig.errors import LogFormatError
+    from rig.replay import params_from_log_config
+
+    path = args.log
+    torque = logread.load_topic(path, "/cmd/torque")
+    laser = logread.load_topic(path, "/meas/laser")
+    for name, arr, field in (("/cmd/torque", torque, "tau_f"), ("/meas/laser", laser, "y_f")):
+        if field not in arr:
+            raise LogFormatError(f"{path}: channel {name} has no field {field}")
+    topics = {c.topic: c for c in logread.read_info(path).channels}
+    exc_topic, exc_field = DEFAULT_EXCITATION
+    if args.excitation:
+        exc_topic, _, exc_field = args.excitation.rpartition(".")
+        if not exc_topic or exc_topic not in topics:
+            raise LogFormatError(f"{path}: --excitation {args.excitation!r}: no channel "
+                                 f"{exc_topic!r} in the log")
+    use_r = exc_topic in topics
+    t = np.intersect1d(torque["t_ns"], laser["t_ns"])
+    r_all = None
+    if use_r:
+        ex = logread.load_topic(path, exc_topic)
+        if exc_field not in ex:
+            raise LogFormatError(f"{path}: channel {exc_topic} has no field {exc_field}")
+        t = np.intersect1d(t, ex["t_ns"])
+        r_all = np.asarray(ex[exc_field], dtype=float)[np.searchsorted(ex["t_ns"], t)]
+    u_all = np.asarray(torque["tau_f"], dtype=float)[np.searchsorted(torque["t_ns"], t)]
+    y_all = np.asarray(laser["y_f"], dtype=float)[np.searchsorted(laser["t_ns"], t)]
+    ok = np.isfinite(u_all) & np.isfinite(y_all)
+    if r_all is not None:
+        ok &= np.isfinite(r_all)
+    # the longest stretch of finite samples (lasers missing at the start give NaN)
+    best = (0, 0)
+    start = None
+    for i, good in enumerate([*ok.tolist(), False]):
+        if good and start is None:
+            start = i
+        elif not good and start is not None:
+            if i - start > best[1] - best[0]:
+                best = (start, i)
+            start = None
+    a, b = best
+    if b - a < 64:
+        raise LogFormatError(f"{path}: fewer than 64 consecutive cycles with a finite tau_f "
+                             f"and y_f ({b - a}); nothing to estimate")
+    config = json.loads(logread.read_attachment(path, "config.json"))
+    fs = params_from_log_config(config, str(path)).f_s
+    u = u_all[a:b]
+    y = y_all[a:b]
+    if float(np.std(u)) == 0.0:
+        raise LogFormatError(f"{path}: tau_f is constant over the recording; the log has no "
+                             "excitation (record a chirp or a step)")
+    full = estimate_frf(u, y, fs, r=None if r_all is None else r_all[a:b])
+    keep = full.f > 0.0
+    e = Frf(f=full.f[keep], H=full.H[keep], coherence=full.coherence[keep])
+    method = f"S_ry/S_ru with r = {exc_topic}.{exc_field}" if use_r else "H1 = S_uy/S_uu"
+    k1 = int(np.argmin(np.abs(e.f - 1.0)))
+    print(f"{path}: {b - a} samples at {fs:g} Hz ({(b - a) / fs:.3f} s), {method}; "
+          f"{e.f.size} bins {e.f[0]:.3g}..{e.f[-1]:.4g} Hz, median coherence "
+          f"{np.median(e.coherence):.3f}, |H({e.f[k1]:.3g} Hz)| = {abs(e.H[k1]) * 1e3:.4g} "
+          "mm/(N m)")
+    if args.json:
+        data = {"log": {"f": e.f.tolist(), "magnitude_db": e.magnitude_db.tolist(),
+                        "phase_deg": e.phase_deg.tolist(), "coherence": e.coherence.tolist(),
+                        "method": method, "samples": int(b - a), "fs": fs}}
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(data))
+        print(f"wrote {args.json}")
+    if args.plot:
+        from plant.plots import plot_frf
+
+        plot_frf({"log": e}, args.plot, f"tau_f -> y_f from {Path(path).name} ({method})")
         print(f"wrote {args.plot}")
     return 0

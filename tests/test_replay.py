@@ -1,0 +1,212 @@
+"""rig/replay.py and `rig replay`: determinism, another tuning, mid-run starts and gaps,
+--to-bus timing on python-can's virtual bus, missing channels, `rig frf --log`."""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import json
+import threading
+import time
+import uuid
+from pathlib import Path
+
+import can
+import numpy as np
+import pytest
+
+from rig import logread
+from rig.cli import main
+from rig.errors import LogFormatError
+from rig.recorder import Field, Recorder, RecorderConfig
+from rig.replay import (
+    ReplayLog,
+    load_replay_log,
+    play_frames,
+    recorded_frames,
+    replay,
+)
+
+REFERENCE = Path(__file__).parent / "data" / "replay" / "reference.mcap"
+CONTROL_TOML = Path(__file__).parents[1] / "config" / "control.toml"
+
+
+@pytest.fixture(scope="module")
+def log() -> ReplayLog:
+    return load_replay_log(REFERENCE)
+
+
+def _rows(log: ReplayLog, keep: np.ndarray) -> ReplayLog:
+    """The log restricted to the rows ``keep`` (a bool mask), gaps recomputed."""
+    changes = {}
+    for f in dataclasses.fields(log):
+        v = getattr(log, f.name)
+        if isinstance(v, np.ndarray):
+            changes[f.name] = v[keep]
+    idx = np.flatnonzero(keep)
+    gap = np.zeros(idx.size, dtype=bool)
+    gap[1:] = np.diff(idx) > 1
+    gap |= log.gap_before[keep]
+    changes["gap_before"] = gap
+    return dataclasses.replace(log, **changes)
+
+
+def test_same_config_replays_exactly(log: ReplayLog) -> None:
+    res = replay(log)
+    assert res.start == "reset" and res.n_compared == log.cycles
+    assert res.exact and res.first_diverging is None
+    assert res.front.max_abs == 0.0 and res.rear.rms == 0.0
+    assert np.array_equal(res.tau_f, log.tau_f) and np.array_equal(res.tau_r, log.tau_r)
+    assert log.enabled.sum() > 1000  # the controller acted in this log
+
+
+def test_mid_run_start_is_reconstructed_exactly(log: ReplayLog) -> None:
+    running = np.flatnonzero(log.enabled)
+    cut = int(running[len(running) // 3])  # mid-run, while the controller acts
+    keep = np.arange(log.cycles) >= cut
+    res = replay(_rows(log, keep))
+    assert res.start == "reconstructed" and res.start_row == 1
+    assert res.exact and res.n_compared == log.cycles - cut - 1
+
+
+def test_a_dropped_cycle_reseeds_the_state(log: ReplayLog) -> None:
+    running = np.flatnonzero(log.enabled)
+    hole = int(running[len(running) // 2])
+    keep = np.ones(log.cycles, dtype=bool)
+    keep[hole] = False
+    cut = _rows(log, keep)
+    res = replay(cut)
+    assert res.exact and len(res.segments) == 2
+    assert res.n_compared == cut.cycles - 1  # the row after the gap re-seeds the state
+    # Without re-seeding (gap ignored) the chain of states breaks: not exact any more.
+    joined = dataclasses.replace(cut, gap_before=np.zeros(cut.cycles, dtype=bool))
+    assert not replay(joined).exact
+
+
+def test_other_tuning_differs_and_plots(tmp_path: Path, log: ReplayLog,
+                                        capsys: pytest.CaptureFixture[str]) -> None:
+    other = tmp_path / "other.toml"
+    text = CONTROL_TOML.read_text().replace("Kp_psi = 4470.0", "Kp_psi = 3000.0")
+    assert "Kp_psi = 3000.0" in text
+    other.write_text(text)
+    png, js = tmp_path / "cmp.png", tmp_path / "cmp.json"
+    assert main(["replay", str(REFERENCE), "--config", str(other), "--plot", str(png),
+                 "--json", str(js)]) == 0
+    out = capsys.readouterr().out
+    assert "exact" in out
+    assert png.stat().st_size > 10_000 and png.read_bytes()[:4] == b"\x89PNG"
+    doc = json.loads(js.read_text())
+    assert doc["log_config"]["exact"] is True
+    o = doc["other_config"]
+    assert o["exact"] is False and o["params"]["Kp_psi"] == 3000.0
+    assert o["tau_f"]["max_abs"] > 1e-3 and o["tau_r"]["rms"] > 0.0
+    assert o["first_diverging_cycle"] is not None
+
+
+def test_changed_controller_exits_1(tmp_path: Path, log: ReplayLog,
+                                    monkeypatch: pytest.MonkeyPatch) -> None:
+    import rig.replay as mod
+
+    orig = mod.replay
+    monkeypatch.setattr(mod, "replay", lambda lg, p=None: orig(
+        lg, lg.params.replace(Ki_y=lg.params.Ki_y * 1.01) if p is None else p))
+    assert main(["replay", str(REFERENCE)]) == 1
+
+
+def _frame_log(path: Path, gaps_ms: list[float]) -> list[int]:
+    rec = Recorder(RecorderConfig())
+    rx = rec.register_frame_channel("/can/rx", bus="t", direction="rx")
+    tx = rec.register_frame_channel("/can/tx", bus="t", direction="tx")
+    rec.start(path)
+    t = 1_000_000_000
+    times = []
+    for i, g in enumerate([0.0, *gaps_ms]):
+        t += round(g * 1e6)
+        times.append(t)
+        ch = rx if i % 2 == 0 else tx
+        rec.push_frame(ch, t, 0x100 + i, False, False, False, 2, bytes([i, 255 - i]))
+    rec.stop()
+    return times
+
+
+def test_to_bus_keeps_order_and_timing(tmp_path: Path) -> None:
+    path = tmp_path / "frames.mcap"
+    gaps = [20.0, 5.0, 40.0, 10.0, 30.0, 15.0, 25.0]
+    times = _frame_log(path, gaps)
+    frames = recorded_frames(path)
+    assert [f.t_ns for f in frames] == times
+    channel = f"replay{uuid.uuid4().hex[:8]}"
+    got: list[tuple[float, can.Message]] = []
+    with can.Bus(interface="virtual", channel=channel) as rx, \
+            can.Bus(interface="virtual", channel=channel) as tx:
+        def receive() -> None:
+            while len(got) < len(times):
+                m = rx.recv(2.0)
+                if m is None:
+                    return
+                got.append((time.perf_counter(), m))
+
+        th = threading.Thread(target=receive)
+        th.start()
+        res = play_frames(frames, tx, speed=1.0)
+        th.join(5.0)
+    assert res.frames == len(times)
+    assert [m.arbitration_id for _, m in got] == [0x100 + i for i in range(len(times))]
+    assert [bytes(m.data) for _, m in got] == [bytes([i, 255 - i]) for i in range(len(times))]
+    arrived = np.diff([t for t, _ in got]) * 1e3
+    # inter-frame gaps within 5 ms of the recorded ones (a loaded 2-core machine)
+    assert np.all(np.abs(arrived - np.asarray(gaps)) < 5.0), arrived
+    assert res.span_s == pytest.approx(sum(gaps) * 1e-3)
+
+
+def test_to_bus_cli_speed_and_direction(tmp_path: Path) -> None:
+    path = tmp_path / "frames.mcap"
+    _frame_log(path, [40.0, 40.0, 40.0, 40.0])
+    channel = f"replay{uuid.uuid4().hex[:8]}"
+    with can.Bus(interface="virtual", channel=channel) as rx:
+        t0 = time.perf_counter()
+        assert main(["replay", str(path), "--to-bus", "--interface", "virtual",
+                     "--channel", channel, "--speed", "2", "--direction", "rx"]) == 0
+        wall = time.perf_counter() - t0
+        ids = []
+        while (m := rx.recv(0.2)) is not None:
+            ids.append(m.arbitration_id)
+    assert ids == [0x100, 0x102, 0x104]  # the rx frames only
+    assert 0.035 < wall < 2.0  # 80 ms of log at speed 2 is 40 ms of playback
+
+
+def test_missing_channel_is_named(tmp_path: Path,
+                                  capsys: pytest.CaptureFixture[str]) -> None:
+    rec = Recorder(RecorderConfig(), resolved_config={"controller": {}})
+    laser = rec.register_channel("/meas/laser", "rig.LaserMeasurement",
+                                 [Field("y_f"), Field("psi_f"), Field("y_r"), Field("psi_r")])
+    path = tmp_path / "partial.mcap"
+    rec.start(path)
+    rec.push(laser, 1, (0.0, 0.0, 0.0, 0.0))
+    rec.stop()
+    with pytest.raises(LogFormatError, match=r"missing channel\(s\) /ref/lateral, /rig/state, "
+                                             r"/cmd/torque, /ctrl/cascade"):
+        load_replay_log(path)
+    assert main(["replay", str(path)]) == 2
+    assert "error:" in capsys.readouterr().err
+    with pytest.raises(LogFormatError, match="no CAN frame channel"):
+        recorded_frames(path)
+
+
+def test_frf_from_a_log_is_finite(tmp_path: Path) -> None:
+    js = tmp_path / "frf.json"
+    assert main(["frf", "--log", str(REFERENCE), "--json", str(js)]) == 0
+    doc = json.loads(js.read_text())["log"]
+    assert doc["method"].startswith("H1") and doc["samples"] > 1000
+    mag = np.asarray(doc["magnitude_db"])
+    assert mag.size > 10 and np.all(np.isfinite(mag))
+    assert np.all(np.isfinite(doc["phase_deg"]))
+
+
+def test_frames_of_the_reference_log_round_trip() -> None:
+    rx = recorded_frames(REFERENCE, "rx")
+    both = recorded_frames(REFERENCE, "both")
+    assert 0 < len(rx) < len(both)
+    assert all(a.t_ns <= b.t_ns for a, b in itertools.pairwise(both))
+    assert {f.direction for f in both} == {"rx", "tx"}
+    assert len(both) == sum(1 for _ in logread.iter_frames(REFERENCE))

@@ -1,0 +1,260 @@
+"""The plant simulator and the daemon as separate processes on vcan0 (issue 7, section 1).
+
+``rig plant`` and ``rig run`` talk over python-can's socketcan interface on vcan0; the
+test drives the daemon through its zenoh operator interface and the plant through its
+zenoh fault commands, and reads the bus itself with a third socket (tests/vcan/hil.py).
+
+- The closed loop tracks the 2 mm lateral step: both y (the LASER_F/LASER_R frames on
+  the wire, decoded with cantools) inside 5 % of the step for HOLD_S, reached within the
+  scaled settling bound.
+- Each injected fault (dropped laser frames, corrupted CRC, frozen counter, stuck
+  sensor) drives the daemon to FAULT within its bound of docs/safety.md, counted in
+  daemon cycles on the wire (one TORQUE_CMD per cycle), with zero torque in every
+  TORQUE_CMD frame from the FAULT cycle on.
+
+The loop rate is ``hil_rate_hz(RIG_VCAN_RATE_SCALE)`` (1 kHz natively; the floor of
+250 Hz in the VM, see hil.py); every time bound is scaled by 1000 Hz / rate. After a
+FAULT the uncontrolled plant leaves the 4 mm range within a few tenths of a second and
+the simulator has no way to put it back, so a FAULT ends a pair: the step and the laser
+drop share one pair, each other fault case starts a fresh one.
+"""
+
+from __future__ import annotations
+
+import itertools
+import time
+import tomllib
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from .hil import (
+    REPO,
+    Frame,
+    HilRig,
+    HilSettings,
+    analyse_fault,
+    crc_ok,
+    data_ids,
+    decode,
+    hil_rate_hz,
+    load_dbc,
+    socketcan_bus,
+)
+
+pytestmark = pytest.mark.vcan
+
+STEP_M = 0.002
+"""The reference step [m] (the paper's Figures 8 and 9)."""
+BAND = 0.05
+"""Tracking tolerance: 5 % of the step."""
+SETTLE_S = 1.0
+"""Nominal bound [s]: inside the band this long after the reference command."""
+HOLD_S = 0.5
+"""... and staying inside it this long [s] (physical time: the plant is real time)."""
+SAFETY = tomllib.loads((REPO / "config" / "safety.toml").read_text())["safety"]
+
+
+class Pairs:
+    """One plant+daemon pair at a time; a FAULT makes it unusable (``dirty``)."""
+
+    def __init__(self, settings: HilSettings) -> None:
+        self.settings = settings
+        self.rig: HilRig | None = None
+        self.dirty = False
+        self.started = 0
+
+    def get(self) -> HilRig:
+        if self.rig is not None and self.dirty:
+            self.close()
+        if self.rig is None:
+            t0 = time.monotonic()
+            self.rig = HilRig(self.settings)
+            self.dirty = False
+            self.started += 1
+            print(f"hil: pair {self.started} up in {time.monotonic() - t0:.1f} s")
+        return self.rig
+
+    def close(self) -> None:
+        rig, self.rig = self.rig, None
+        if rig is not None:
+            codes = rig.close()
+            assert all(c == 0 for c in codes.values()), f"exit statuses {codes}\n" + (
+                rig.describe())
+
+
+@pytest.fixture(scope="module")
+def settings(vcan_rate_scale: float, vcan_channel: str,
+             tmp_path_factory: pytest.TempPathFactory) -> HilSettings:
+    rate = hil_rate_hz(vcan_rate_scale)
+    print(f"hil: loop {rate:g} Hz for plant and daemon (RIG_VCAN_RATE_SCALE="
+          f"{vcan_rate_scale:g}), time bounds x{1000.0 / rate:g}")
+    return HilSettings(rate, socketcan_bus(vcan_channel), tmp_path_factory.mktemp("hil"))
+
+
+@pytest.fixture(scope="module")
+def pairs(settings: HilSettings) -> Iterator[Pairs]:
+    p = Pairs(settings)
+    try:
+        yield p
+    finally:
+        p.close()
+
+
+def start_running(rig: HilRig, s: HilSettings) -> None:
+    """RUNNING at y_ref = 0 with the enable ramp done."""
+    rig.run_from_any_state(s.seconds(5.0))
+    ramp = float(SAFETY["enable_ramp_s"])
+    rig.wait("torque limit at tau_max after the enable ramp",
+             lambda t: t["torque_limit_Nm"] >= 0.999 * rig.status()["limits"]["tau_max_Nm"]
+             or t["state"] != "RUNNING", ramp + s.seconds(1.0))
+    tel = rig.telemetry()
+    assert tel["state"] == "RUNNING", f"{tel}\n{rig.describe()}"
+
+
+def laser_y(db: Any, frames: list[Frame]) -> list[tuple[float, str, float]]:
+    """(kernel time [s], bridge, y [m]) of every LASER_F/LASER_R frame."""
+    out = []
+    for f in frames:
+        if f.id in (288, 289):
+            v = decode(db, f)
+            out.append((f.t, "f", v["y_f"]) if f.id == 288 else (f.t, "r", v["y_r"]))
+    return out
+
+
+def test_closed_loop_tracks_a_2mm_step(pairs: Pairs, settings: HilSettings) -> None:
+    rig = pairs.get()
+    start_running(rig, settings)
+    db = rig.db
+    bound = settings.seconds(SETTLE_S)
+    with rig.capture(("LASER_F", "LASER_R", "TORQUE_CMD")) as mon:
+        time.sleep(0.1)
+        t_cmd = time.time()  # the kernel stamps frames with the wall clock (facts.md)
+        ans = rig.command("ref", {"y": STEP_M, "bridge": "both", "relative": False})
+        assert ans["accepted"], ans
+        settled_at: float | None = None
+        deadline = time.monotonic() + bound + HOLD_S + 1.0
+        while time.monotonic() < deadline:
+            time.sleep(0.1)
+            ys = laser_y(db, mon.since(0))
+            # the last sample outside the band (per bridge, after the command)
+            out = [t for t, _, y in ys if t > t_cmd and abs(y - STEP_M) > BAND * STEP_M]
+            last_out = max(out) if out else t_cmd
+            if ys and ys[-1][0] - last_out >= HOLD_S:
+                settled_at = last_out - t_cmd
+                break
+        frames = mon.since(0)
+    tel = rig.telemetry()
+    ys = [(t - t_cmd, b, y) for t, b, y in laser_y(db, frames) if t > t_cmd]
+    late = [(t, b, y) for t, b, y in ys if settled_at is not None and t > settled_at]
+    worst = max((abs(y - STEP_M) for _, _, y in late), default=float("nan"))
+    torques = [decode(db, f) for f in frames if f.id == 256]
+    at_limit = sum(1 for v in torques if abs(v["tau_fr"]) >= 4.99 or abs(v["tau_rr"]) >= 4.99)
+    summary = (f"rate {settings.rate_hz:g} Hz: settled (inside +-{BAND * STEP_M * 1e6:.0f} um "
+               f"for {HOLD_S} s) {settled_at if settled_at is None else round(settled_at, 3)} s "
+               f"after the command (bound {bound:g} s); worst |y - 2 mm| after that "
+               f"{worst * 1e6:.1f} um over {len(late)} laser frames; torque at its limit in "
+               f"{at_limit} of {len(torques)} TORQUE_CMD frames; state {tel['state']}")
+    print(f"hil: {summary}")
+    assert tel["state"] == "RUNNING", f"{summary}\n{rig.describe()}"
+    assert settled_at is not None and settled_at <= bound, f"{summary}\n{rig.describe()}"
+    assert len(late) >= 0.5 * HOLD_S * settings.rate_hz * 2, summary  # both lasers, gaps
+    bridges = {b for _, b, _ in late}
+    assert bridges == {"f", "r"}, summary
+
+
+# (fault, frame, nominal duration [s], bound [cycles], cause in the FAULT reason)
+CASES = {
+    "drop": ("drop", "LASER_F", 0.03, int(SAFETY["laser_timeout_cycles"]),
+             "no valid laser frame from the front bridge"),
+    "corrupt_crc": ("corrupt_crc", "LASER_R", 0.02, 0, "end-to-end check failures"),
+    "freeze_counter": ("freeze_counter", "LASER_F", 0.02, 0, "end-to-end check failures"),
+    "stuck_sensor": ("stuck_sensor", "LASER_F", 2.0,
+                     int(SAFETY["range_debounce_cycles"]) - 1, "out of range"),
+}
+
+
+def event_frame(kind: str, db: Any, frames: list[Frame], frame_id: int) -> tuple[int, int]:
+    """(index of the frame the bound counts from, index of the first faulty frame) in
+    the capture, read off the wire with cantools (see each case)."""
+    ids = data_ids(db)
+    own = [i for i, f in enumerate(frames) if f.id == frame_id]
+    limit = int(SAFETY["e2e_failure_limit"])
+    if kind == "drop":
+        # the last valid frame before the longest gap; the bound: N cycles after it
+        gaps = [(frames[b].t - frames[a].t, a, b) for a, b in itertools.pairwise(own)]
+        assert gaps, "no laser frames captured"
+        _, a, _ = max(gaps)
+        assert crc_ok(frames[a].data, ids[frame_id])
+        return a, a
+    if kind == "corrupt_crc":
+        bad = [i for i in own if not crc_ok(frames[i].data, ids[frame_id])]
+        assert len(bad) > limit, f"only {len(bad)} frames with a bad CRC on the wire"
+        return bad[limit], bad[0]  # the failure that takes the count over the limit
+    if kind == "freeze_counter":
+        rep = [b for a, b in itertools.pairwise(own)
+               if frames[a].data[1] & 0x0F == frames[b].data[1] & 0x0F]
+        assert all(crc_ok(frames[i].data, ids[frame_id]) for i in rep)
+        assert len(rep) > limit, f"only {len(rep)} repeated counters on the wire"
+        return rep[limit], rep[0]
+    # stuck sensor: no watchdog sees the stuck value itself (docs/safety.md); the range
+    # watchdog trips M - 1 cycles after the first out-of-range laser sample
+    y_lim, psi_lim = float(SAFETY["y_limit_m"]), float(SAFETY["psi_limit_rad"])
+    for i, f in enumerate(frames):
+        if f.id in (288, 289):
+            v = decode(db, f)
+            b = "f" if f.id == 288 else "r"
+            if abs(v[f"y_{b}"]) > y_lim or abs(v[f"psi_{b}"]) > psi_lim:
+                return i, own[0] if own else i
+    raise AssertionError("no out-of-range laser sample on the wire")
+
+
+@pytest.mark.parametrize("case", list(CASES))
+def test_fault_drives_the_daemon_to_fault_with_zero_torque(
+    case: str, pairs: Pairs, settings: HilSettings
+) -> None:
+    kind, frame, nominal_s, bound, cause = CASES[case]
+    rig = pairs.get()
+    start_running(rig, settings)
+    db = rig.db
+    hold_cycles = 20
+    with rig.capture(("LASER_F", "LASER_R", "TORQUE_CMD", "CTRL_HEARTBEAT")) as mon:
+        time.sleep(settings.period_s * 20)
+        answer = rig.fault(kind, frame, settings.seconds(nominal_s))
+        pairs.dirty = True
+        tel = rig.wait("FAULT", lambda t: t["state"] == "FAULT",
+                       settings.seconds(nominal_s + 0.5))
+        time.sleep(settings.period_s * (hold_cycles + 5))
+        frames = mon.since(0)
+    wf = analyse_fault(db, frames)
+    assert wf.fault_cycle is not None, "no FAULT heartbeat on the wire"
+    ev, first_bad = event_frame(kind, db, frames, rig.ids[frame])
+    e = wf.cycle_after(ev)
+    n = wf.fault_cycle - e
+    summary = (f"{case} ({answer}): FAULT '{tel['fault']}' {n} daemon cycle(s) after the "
+               f"cycle that could first see the {'last valid' if kind == 'drop' else 'decisive'}"
+               f" frame; bound {bound} (+1 for a frame arriving just after read), at "
+               f"{settings.rate_hz:g} Hz = {(bound + 1) * settings.period_s * 1e3:.1f} ms")
+    print(f"hil: {summary}")
+    assert cause in tel["fault"], summary
+    assert n <= bound + 1, summary
+    if kind == "drop":  # not early either (-1: delivery order across CPUs)
+        assert n >= bound - 1, summary
+    else:
+        assert wf.fault_cycle >= wf.cycle_after(first_bad), f"FAULT before the fault; {summary}"
+    after = wf.cycles[wf.fault_cycle:]
+    assert len(after) >= hold_cycles, f"only {len(after)} cycles captured after FAULT"
+    nonzero = [tau for _, tau in after if any(tau)]
+    assert not nonzero, f"non-zero TORQUE_CMD in FAULT: {nonzero[:5]}; {summary}"
+
+
+def test_bounds_are_the_documented_ones() -> None:
+    """The bounds above are docs/safety.md's defaults, read from config/safety.toml."""
+    doc = (Path(REPO) / "docs" / "safety.md").read_text()
+    assert f"N = {SAFETY['laser_timeout_cycles']}" in doc
+    assert f"M = {SAFETY['range_debounce_cycles']}" in doc
+    assert f"{SAFETY['e2e_failure_limit']} per {SAFETY['e2e_window_cycles']} cycles" in doc
+    dbc = load_dbc()
+    assert dbc.get_message_by_name("LASER_F").cycle_time == 1

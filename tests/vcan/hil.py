@@ -3,29 +3,35 @@ tests/vcan/test_wire_capture.py; docs/vcan.md, "The HIL suite").
 
 :class:`HilRig` starts the plant simulator (``rig plant``) and the daemon (``rig run``)
 as two separate processes, each in its own process group, on the same bus (socketcan
-on vcan0 in the tests), both loops at ``1000 * scale`` Hz. The operator interface is
-the daemon's zenoh interface on a free loopback port (:class:`rig.operator.OperatorClient`);
-faults go to the plant's zenoh command session on another free port
-(:func:`rig.faults.send_fault`). :meth:`HilRig.close` always ends both process groups
-and closes every zenoh session (facts.md: an open session hangs the process at exit).
+on vcan0 in the tests). The operator interface is the daemon's zenoh interface on a
+free loopback port (:class:`rig.operator.OperatorClient`); faults go to the plant's
+zenoh command session on another free port (:func:`rig.faults.send_fault`).
+:meth:`HilRig.close` always ends both process groups and closes every zenoh session
+(facts.md: an open session hangs the process at exit).
 
-What the rate scale changes besides the two loop rates (so that every bound the safety
-machine counts in cycles stays the same number of cycles):
+The rate scale (RIG_VCAN_RATE_SCALE, ``scale``): both processes run their unmodified
+nominal configuration (1 kHz loop, controller f_s 1 kHz, DBC periods, E2E timeouts,
+converter timeout, every watchdog) on a **slowed clock**: :data:`LAUNCH` replaces
+``time.monotonic[_ns]``, ``time.perf_counter[_ns]`` and ``time.sleep`` in the child
+before the rig is imported, so that their time runs at ``scale`` times the wall clock
+(the loop then runs at ``1000 * scale`` Hz of wall-clock time and every frame period on
+the wire is its DBC period / scale). The plant's simulated physics, the controller and
+every bound counted in cycles stay exactly nominal; the test scales its own waits by
+1 / scale (``vcan_seconds``). Natively scale = 1: the clock is the real one. Why not
+just a lower loop rate: the controller is designed at 1 kHz; at 150 Hz it left the
+20 mrad yaw range within a second of enable in 2 of 3 runs (measured 2026-12-13), and
+in the VM even 100 Hz of real time was not kept (docs/vcan.md).
 
-- ``controller.f_s``: the discrete controller runs at the loop rate (the daemon
-  refuses a mismatch);
-- ``bus.e2e.timeout_cycles = 5 / scale`` for both sides: the E2E timeout is a multiple
-  of the DBC period (1 ms for the laser and torque frames), so at 150 Hz the nominal 5
-  would call every 6.7 ms laser frame stale; 5 / scale keeps it at 5 loop periods;
-- ``plant_sim.converter.cmd_timeout_s = 0.02 / scale`` (20 torque periods);
-- ``operator.command_timeout_s = 0.5 / scale``.
+Under a slowed clock (scale < 1) two settings change, both only CPU: ``loop.spin_s = 0``
+(the sleep's wake-up error shrinks by the scale, so no spinning is needed) and
+``operator.poll_interval_s = 0.002 / scale`` (the operator thread polls on
+``threading.Event.wait``, which keeps wall-clock time). The daemon's recorder is off
+(``recorder.enabled = false``): the wire capture is the record here, and the MCAP
+writer's CPU would be taken from the two loops in the VM.
 
-The daemon's recorder is off (``recorder.enabled = false``): the wire capture is the
-record here, and the MCAP writer's CPU would be taken from the two loops in the VM.
-
-The monitor (:class:`WireMonitor`) is a third socket on the bus, receiving every frame
-in the kernel's delivery order, decoded with cantools and the DBC, never with the
-project's codec.
+The monitor (:meth:`HilRig.capture`) is a third socket on the bus, receiving every frame
+in the kernel's delivery order; frames are decoded with cantools and the DBC, never with
+the project's codec.
 """
 
 from __future__ import annotations
@@ -50,7 +56,6 @@ import cantools.autosar
 
 REPO = Path(__file__).resolve().parents[2]
 DBC_PATH = REPO / "config" / "rig.dbc"
-RIG = str(Path(sys.executable).with_name("rig"))
 NOMINAL_HZ = 1000.0
 STATES = ("DISABLED", "READY", "RUNNING", "QUICKSTOP", "FAULT", "ESTOP")
 """ctrl_state values of CTRL_HEARTBEAT (config/rig.dbc VAL_ 144)."""
@@ -89,12 +94,13 @@ def crc_ok(data: bytes, ids: Sequence[int]) -> bool:
 class RigProcess:
     """A ``rig`` subcommand in its own process group; output collected line by line."""
 
-    def __init__(self, name: str, argv: Sequence[str], cwd: Path) -> None:
+    def __init__(self, name: str, argv: Sequence[str], cwd: Path, scale: float = 1.0) -> None:
         self.name = name
         self.argv = list(argv)
         self.proc = subprocess.Popen(
-            [RIG, *argv], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-            cwd=cwd, start_new_session=True, stdin=subprocess.DEVNULL,
+            [sys.executable, "-c", LAUNCH, repr(scale), *argv], stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT, text=True, cwd=cwd, start_new_session=True,
+            stdin=subprocess.DEVNULL,
         )
         self.output: list[str] = []
         self._lines: queue.Queue[str] = queue.Queue()
@@ -186,25 +192,31 @@ class WireMonitor(can.Listener):
 
 
 # --------------------------------------------------------------------------- the rig
-MIN_STABLE_HZ = 250.0
-"""Lowest loop rate of the HIL pair [Hz]. The controller is designed at 1 kHz
-(config/control.toml); with the HIL's transport delay (one plant period plus one daemon
-period between a laser sample and its torque) it tracks the 2 mm step at 250 Hz
-(torque chattering at its limit) but at 150 Hz it left the 20 mrad yaw range within a
-second of enable in 2 of 3 runs on this machine (measured 2026-12-13, docs/vcan.md)."""
-
-
-def hil_rate_hz(scale: float) -> float:
-    """The HIL pair's loop rate for RIG_VCAN_RATE_SCALE ``scale``: 1000 * scale, not
-    below :data:`MIN_STABLE_HZ`."""
-    return max(NOMINAL_HZ * scale, MIN_STABLE_HZ)
+LAUNCH = """
+import sys, time
+s = float(sys.argv.pop(1))
+if s != 1.0:
+    _mn, _pn, _sl = time.monotonic_ns, time.perf_counter_ns, time.sleep
+    _m0, _p0 = _mn(), _pn()
+    def monotonic_ns(): return _m0 + int((_mn() - _m0) * s)
+    def perf_counter_ns(): return _p0 + int((_pn() - _p0) * s)
+    time.monotonic_ns = monotonic_ns
+    time.perf_counter_ns = perf_counter_ns
+    time.monotonic = lambda: monotonic_ns() * 1e-9
+    time.perf_counter = lambda: perf_counter_ns() * 1e-9
+    time.sleep = lambda d: _sl(d / s if d > 0 else 0.0)
+from rig.cli import main
+sys.exit(main())
+"""
+"""``python -c LAUNCH <scale> <rig arguments>``: ``rig`` on a clock slowed to ``scale``."""
 
 
 @dataclass(frozen=True)
 class HilSettings:
-    """How the pair runs: loop rate, bus, working folder, extra overrides."""
+    """How the pair runs: clock scale, bus, working folder, extra overrides."""
 
-    rate_hz: float
+    scale: float
+    """Child time per wall-clock time (RIG_VCAN_RATE_SCALE)."""
     bus: tuple[str, ...]
     """``--set`` overrides of the [bus] table, the same for both processes."""
     workdir: Path
@@ -212,17 +224,18 @@ class HilSettings:
     extra_plant: tuple[str, ...] = ()
 
     @property
-    def period_s(self) -> float:
-        return 1.0 / self.rate_hz
+    def rate_hz(self) -> float:
+        """The loops' rate in wall-clock time [Hz]."""
+        return NOMINAL_HZ * self.scale
 
     @property
-    def slow(self) -> float:
-        """How much longer than nominal a loop cycle is (1 at 1 kHz)."""
-        return NOMINAL_HZ / self.rate_hz
+    def period_s(self) -> float:
+        """One loop cycle in wall-clock time [s]."""
+        return 1.0 / self.rate_hz
 
     def seconds(self, nominal_s: float) -> float:
-        """A nominal (1 kHz) time bound at this rate [s]."""
-        return nominal_s * self.slow
+        """A nominal time (the children's) in wall-clock time [s]."""
+        return nominal_s / self.scale
 
 
 def socketcan_bus(channel: str) -> tuple[str, ...]:
@@ -239,8 +252,7 @@ class HilRig:
         from rig.operator import OperatorClient
 
         self.s = settings
-        k = settings.slow
-        rate = settings.rate_hz
+        scale = settings.scale
         self.op_port = free_port()
         self.cmd_port = free_port()
         self.db = load_dbc()
@@ -249,33 +261,25 @@ class HilRig:
             (o.split("=", 1)[1].strip('"') for o in settings.bus if o.startswith("bus.channel")),
             "rig0",
         )
-        e2e = f"bus.e2e.timeout_cycles={5.0 * k!r}"
-        self.daemon_argv = [
-            "run", *(f for o in (*settings.bus, e2e) for f in ("--set", o)),
-            "--set", f"loop.rate_hz={rate!r}", "--set", f"controller.f_s={rate!r}",
-            "--set", f'operator.zenoh.listen=["tcp/127.0.0.1:{self.op_port}"]',
-            "--set", f"operator.command_timeout_s={0.5 * k!r}",
-            "--set", "recorder.enabled=false",
-            "--set", "safety.overrun_limit=1000",
-            *(f for o in settings.extra_daemon for f in ("--set", o)),
-        ]
-        self.plant_argv = [
-            "plant", *(f for o in (*settings.bus, e2e) for f in ("--set", o)),
-            "--set", f"loop.rate_hz={rate!r}",
-            "--set", f"plant_sim.converter.cmd_timeout_s={0.02 * k!r}",
-            "--set", f"plant_sim.sensor.latency_samples={round(1.0 / k)}",
-            "--set", f'plant_sim.command.zenoh.listen=["tcp/127.0.0.1:{self.cmd_port}"]',
-            *(f for o in settings.extra_plant for f in ("--set", o)),
-        ]
+        slowed = ("loop.spin_s=0.0",) if scale != 1.0 else ()
+        poll = (f"operator.poll_interval_s={min(0.1, 0.002 / scale)!r}",) if scale != 1.0 else ()
+        daemon_set = (*settings.bus, *slowed, *poll, "recorder.enabled=false",
+                      f'operator.zenoh.listen=["tcp/127.0.0.1:{self.op_port}"]',
+                      *settings.extra_daemon)
+        plant_set = (*settings.bus, *slowed,
+                     f'plant_sim.command.zenoh.listen=["tcp/127.0.0.1:{self.cmd_port}"]',
+                     *settings.extra_plant)
+        self.daemon_argv = ["run", *(f for o in daemon_set for f in ("--set", o))]
+        self.plant_argv = ["plant", *(f for o in plant_set for f in ("--set", o))]
         self.plant: RigProcess | None = None
         self.daemon: RigProcess | None = None
         self.client: OperatorClient | None = None
         self._fault_session: Any = None
         try:
-            self.plant = RigProcess("rig plant", self.plant_argv, settings.workdir)
-            self.daemon = RigProcess("rig run", self.daemon_argv, settings.workdir)
-            # Python imports numpy, scipy, zenoh... ~15x slower in the VM: scale the wait.
-            start_s = 20.0 + 15.0 * k
+            self.plant = RigProcess("rig plant", self.plant_argv, settings.workdir, scale)
+            self.daemon = RigProcess("rig run", self.daemon_argv, settings.workdir, scale)
+            # Importing numpy, scipy, zenoh... takes ~35 s in the VM (both at once).
+            start_s = 150.0
             self.plant.wait_for("plant: ", start_s)
             self.daemon.wait_for("rig daemon running", start_s)
             self.client = OperatorClient(OperatorConfig(), (f"tcp/127.0.0.1:{self.op_port}",))
@@ -377,6 +381,17 @@ class HilRig:
         finally:
             notifier.stop(1.0)
             bus.shutdown()
+
+
+def start_running(rig: HilRig, s: HilSettings, enable_ramp_s: float) -> None:
+    """RUNNING with the enable ramp (``enable_ramp_s`` [s], config/safety.toml) done."""
+    rig.run_from_any_state(s.seconds(1.0) + 5.0)
+    tau_max = float(rig.status()["limits"]["tau_max_Nm"])
+    rig.wait("torque limit at tau_max after the enable ramp",
+             lambda t: t["torque_limit_Nm"] >= 0.999 * tau_max or t["state"] != "RUNNING",
+             s.seconds(enable_ramp_s + 0.5))
+    tel = rig.telemetry()
+    assert tel["state"] == "RUNNING", f"{tel}\n{rig.describe()}"
 
 
 # --------------------------------------------------------------------------- decoding

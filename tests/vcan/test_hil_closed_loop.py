@@ -12,9 +12,10 @@ zenoh fault commands, and reads the bus itself with a third socket (tests/vcan/h
   daemon cycles on the wire (one TORQUE_CMD per cycle), with zero torque in every
   TORQUE_CMD frame from the FAULT cycle on.
 
-The loop rate is ``hil_rate_hz(RIG_VCAN_RATE_SCALE)`` (1 kHz natively; the floor of
-250 Hz in the VM, see hil.py); every time bound is scaled by 1000 Hz / rate. After a
-FAULT the uncontrolled plant leaves the 4 mm range within a few tenths of a second and
+Both processes run their nominal 1 kHz configuration on a clock slowed by
+RIG_VCAN_RATE_SCALE (hil.py: 150 Hz of wall-clock time in the VM, 1 kHz natively); every
+wall-clock bound here is the nominal one divided by the scale. After a FAULT the
+uncontrolled plant leaves the 4 mm range within a few tenths of a second and
 the simulator has no way to put it back, so a FAULT ends a pair: the step and the laser
 drop share one pair, each other fault case starts a fresh one.
 """
@@ -39,9 +40,9 @@ from .hil import (
     crc_ok,
     data_ids,
     decode,
-    hil_rate_hz,
     load_dbc,
     socketcan_bus,
+    start_running,
 )
 
 pytestmark = pytest.mark.vcan
@@ -88,10 +89,10 @@ class Pairs:
 @pytest.fixture(scope="module")
 def settings(vcan_rate_scale: float, vcan_channel: str,
              tmp_path_factory: pytest.TempPathFactory) -> HilSettings:
-    rate = hil_rate_hz(vcan_rate_scale)
-    print(f"hil: loop {rate:g} Hz for plant and daemon (RIG_VCAN_RATE_SCALE="
-          f"{vcan_rate_scale:g}), time bounds x{1000.0 / rate:g}")
-    return HilSettings(rate, socketcan_bus(vcan_channel), tmp_path_factory.mktemp("hil"))
+    s = HilSettings(vcan_rate_scale, socketcan_bus(vcan_channel), tmp_path_factory.mktemp("hil"))
+    print(f"hil: plant and daemon at 1000 Hz of their clock, slowed to {vcan_rate_scale:g}: "
+          f"{s.rate_hz:g} Hz of wall-clock time, time bounds x{1 / vcan_rate_scale:.3g}")
+    return s
 
 
 @pytest.fixture(scope="module")
@@ -101,17 +102,6 @@ def pairs(settings: HilSettings) -> Iterator[Pairs]:
         yield p
     finally:
         p.close()
-
-
-def start_running(rig: HilRig, s: HilSettings) -> None:
-    """RUNNING at y_ref = 0 with the enable ramp done."""
-    rig.run_from_any_state(s.seconds(5.0))
-    ramp = float(SAFETY["enable_ramp_s"])
-    rig.wait("torque limit at tau_max after the enable ramp",
-             lambda t: t["torque_limit_Nm"] >= 0.999 * rig.status()["limits"]["tau_max_Nm"]
-             or t["state"] != "RUNNING", ramp + s.seconds(1.0))
-    tel = rig.telemetry()
-    assert tel["state"] == "RUNNING", f"{tel}\n{rig.describe()}"
 
 
 def laser_y(db: Any, frames: list[Frame]) -> list[tuple[float, str, float]]:
@@ -126,41 +116,43 @@ def laser_y(db: Any, frames: list[Frame]) -> list[tuple[float, str, float]]:
 
 def test_closed_loop_tracks_a_2mm_step(pairs: Pairs, settings: HilSettings) -> None:
     rig = pairs.get()
-    start_running(rig, settings)
+    start_running(rig, settings, float(SAFETY["enable_ramp_s"]))
     db = rig.db
-    bound = settings.seconds(SETTLE_S)
+    k = settings.scale  # child (nominal) seconds per wall-clock second
+    hold_wall = settings.seconds(HOLD_S)
     with rig.capture(("LASER_F", "LASER_R", "TORQUE_CMD")) as mon:
-        time.sleep(0.1)
+        time.sleep(settings.seconds(0.1))
         t_cmd = time.time()  # the kernel stamps frames with the wall clock (facts.md)
         ans = rig.command("ref", {"y": STEP_M, "bridge": "both", "relative": False})
         assert ans["accepted"], ans
         settled_at: float | None = None
-        deadline = time.monotonic() + bound + HOLD_S + 1.0
+        deadline = time.monotonic() + settings.seconds(SETTLE_S + HOLD_S) + 1.0
         while time.monotonic() < deadline:
-            time.sleep(0.1)
+            time.sleep(0.2)
             ys = laser_y(db, mon.since(0))
-            # the last sample outside the band (per bridge, after the command)
+            # the last sample outside the band after the command
             out = [t for t, _, y in ys if t > t_cmd and abs(y - STEP_M) > BAND * STEP_M]
             last_out = max(out) if out else t_cmd
-            if ys and ys[-1][0] - last_out >= HOLD_S:
-                settled_at = last_out - t_cmd
+            if ys and ys[-1][0] - last_out >= hold_wall:
+                settled_at = (last_out - t_cmd) * k
                 break
         frames = mon.since(0)
     tel = rig.telemetry()
-    ys = [(t - t_cmd, b, y) for t, b, y in laser_y(db, frames) if t > t_cmd]
+    ys = [((t - t_cmd) * k, b, y) for t, b, y in laser_y(db, frames) if t > t_cmd]
     late = [(t, b, y) for t, b, y in ys if settled_at is not None and t > settled_at]
     worst = max((abs(y - STEP_M) for _, _, y in late), default=float("nan"))
     torques = [decode(db, f) for f in frames if f.id == 256]
     at_limit = sum(1 for v in torques if abs(v["tau_fr"]) >= 4.99 or abs(v["tau_rr"]) >= 4.99)
-    summary = (f"rate {settings.rate_hz:g} Hz: settled (inside +-{BAND * STEP_M * 1e6:.0f} um "
-               f"for {HOLD_S} s) {settled_at if settled_at is None else round(settled_at, 3)} s "
-               f"after the command (bound {bound:g} s); worst |y - 2 mm| after that "
-               f"{worst * 1e6:.1f} um over {len(late)} laser frames; torque at its limit in "
-               f"{at_limit} of {len(torques)} TORQUE_CMD frames; state {tel['state']}")
+    summary = (f"loop 1000 Hz on a clock at {k:g}x ({settings.rate_hz:g} Hz wall): settled "
+               f"(inside +-{BAND * STEP_M * 1e6:.0f} um for {HOLD_S} s) "
+               f"{settled_at if settled_at is None else round(settled_at, 3)} s after the "
+               f"command (bound {SETTLE_S:g} s; times of the plant's clock); worst |y - 2 mm| "
+               f"after that {worst * 1e6:.1f} um over {len(late)} laser frames; torque at its "
+               f"limit in {at_limit} of {len(torques)} TORQUE_CMD frames; state {tel['state']}")
     print(f"hil: {summary}")
     assert tel["state"] == "RUNNING", f"{summary}\n{rig.describe()}"
-    assert settled_at is not None and settled_at <= bound, f"{summary}\n{rig.describe()}"
-    assert len(late) >= 0.5 * HOLD_S * settings.rate_hz * 2, summary  # both lasers, gaps
+    assert settled_at is not None and settled_at <= SETTLE_S, f"{summary}\n{rig.describe()}"
+    assert len(late) >= HOLD_S * 1000.0, summary  # both lasers, 1 ms each, half of them
     bridges = {b for _, b, _ in late}
     assert bridges == {"f", "r"}, summary
 
@@ -217,12 +209,12 @@ def test_fault_drives_the_daemon_to_fault_with_zero_torque(
 ) -> None:
     kind, frame, nominal_s, bound, cause = CASES[case]
     rig = pairs.get()
-    start_running(rig, settings)
+    start_running(rig, settings, float(SAFETY["enable_ramp_s"]))
     db = rig.db
     hold_cycles = 20
     with rig.capture(("LASER_F", "LASER_R", "TORQUE_CMD", "CTRL_HEARTBEAT")) as mon:
         time.sleep(settings.period_s * 20)
-        answer = rig.fault(kind, frame, settings.seconds(nominal_s))
+        answer = rig.fault(kind, frame, nominal_s)
         pairs.dirty = True
         tel = rig.wait("FAULT", lambda t: t["state"] == "FAULT",
                        settings.seconds(nominal_s + 0.5))
@@ -236,7 +228,7 @@ def test_fault_drives_the_daemon_to_fault_with_zero_torque(
     summary = (f"{case} ({answer}): FAULT '{tel['fault']}' {n} daemon cycle(s) after the "
                f"cycle that could first see the {'last valid' if kind == 'drop' else 'decisive'}"
                f" frame; bound {bound} (+1 for a frame arriving just after read), at "
-               f"{settings.rate_hz:g} Hz = {(bound + 1) * settings.period_s * 1e3:.1f} ms")
+               f"1 kHz of the daemon's clock = {bound + 1} ms)")
     print(f"hil: {summary}")
     assert cause in tel["fault"], summary
     assert n <= bound + 1, summary

@@ -6,7 +6,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: setup demo test lint typecheck pytest clean
+.PHONY: setup demo analyses test lint typecheck pytest clean
 
 setup: $(STAMP)
 
@@ -16,7 +16,12 @@ $(STAMP): pyproject.toml
 	$(BIN)/pip install --quiet -e '.[test]'
 	touch $(STAMP)
 
+# The main job: plant simulator and daemon as two processes, the demo scenario, a plot.
 demo: setup
+	$(BIN)/rig demo
+
+# The paper's analyses (Figures 5-9) as plots in out/.
+analyses: setup
 	$(BIN)/rig eig --plot out/eigenvalues.png --json out/eigenvalues.json
 	$(BIN)/rig sim step --model linear --model nonlinear --v-roller 2 --plot out/step-2ms.png
 	$(BIN)/rig sim step --model linear --model nonlinear --v-roller 6 --plot out/step-6ms.png

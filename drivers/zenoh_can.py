@@ -15,18 +15,21 @@ timestamp [s, wall clock ``time.time()`` at the sender], arbitration id, flags (
 extended id, 1 remote, 2 error frame, 3 FD, 4 bit-rate switch, 5 error-state
 indicator), DLC in bytes; then the data bytes. 22 bytes of header.
 
-Semantics: a bus does not receive its own frames (the sender id is compared), received
-frames are put in a bounded queue (the oldest frame is dropped when it is full, and
-counted in ``rx_overflows``) read by ``recv(timeout)``; the receive timestamp of a frame
-is the sender's timestamp (the instant it went on the "bus"). ``can_filters`` are applied
-in the zenoh callback before queueing, so unwanted frames never fill the queue.
+Semantics: a bus does not receive its own frames (the sender id is compared); received
+samples wait in a bounded zenoh ring channel (``zenoh.handlers.RingChannel``: when it is
+full the oldest sample is dropped, which the receiver's E2E sequence check counts as lost
+frames) and are decoded in the thread that calls ``recv(timeout)``. No Python callback
+runs on zenoh's threads, so receiving never takes the GIL away from the control loop:
+with a callback subscriber each frame cost the loop thread a GIL hand-over, which made
+the 1 kHz loop overrun on a 2-core machine. The receive timestamp of a frame is the
+sender's timestamp (the instant it went on the "bus"). ``can_filters`` are applied in
+``recv``, before a frame is returned.
 """
 
 from __future__ import annotations
 
 import contextlib
 import os
-import queue
 import struct
 import time
 from collections.abc import Sequence
@@ -119,7 +122,7 @@ class ZenohBus(can.BusABC):
     the keyword arguments ``mode``, ``listen``, ``connect``, ``multicast_scouting``,
     ``gossip_scouting``, and closed by :meth:`shutdown`.
     fd: announce CAN FD (``protocol``); frames keep their own FD flag either way.
-    rx_queue_size: bound of the receive queue [frames].
+    rx_queue_size: capacity of the receive ring channel [frames].
     """
 
     def __init__(
@@ -148,11 +151,8 @@ class ZenohBus(can.BusABC):
         self.channel_info = f"zenoh {KEY_PREFIX}/{self.channel}"
         self._can_protocol = can.CanProtocol.CAN_FD if fd else can.CanProtocol.CAN_20
         self._sender = int.from_bytes(os.urandom(8), "little")
-        self._queue: queue.Queue[can.Message] = queue.Queue(maxsize=rx_queue_size)
         self._publishers: dict[str, Any] = {}
         self._flt: tuple[tuple[int, int, bool | None], ...] | None = None
-        self.rx_overflows = 0
-        """Frames dropped because the receive queue was full."""
         self.rx_malformed = 0
         """Payloads on the channel's keys that were not valid frames."""
         self._owns_session = session is None
@@ -175,7 +175,7 @@ class ZenohBus(can.BusABC):
         self._session = session
         try:
             self._subscriber = session.declare_subscriber(
-                f"{KEY_PREFIX}/{self.channel}/**", self._on_sample
+                f"{KEY_PREFIX}/{self.channel}/**", zenoh.handlers.RingChannel(rx_queue_size)
             )
         except Exception as exc:
             if self._owns_session:
@@ -185,15 +185,15 @@ class ZenohBus(can.BusABC):
 
     # -- receive -------------------------------------------------------------------------
 
-    def _on_sample(self, sample: Any) -> None:
-        """zenoh callback (its own thread): filter and queue one frame. Never raises."""
+    def _take(self, sample: Any) -> can.Message | None:
+        """Decode one sample; None for our own frames, filtered-out and malformed ones."""
         try:
             sender, msg = unpack_frame(sample.payload.to_bytes(), self.channel)
         except (ValueError, struct.error):
             self.rx_malformed += 1
-            return
+            return None
         if sender == self._sender:
-            return
+            return None
         flt = self._flt
         if flt is not None and not msg.is_error_frame:
             arb, ext = msg.arbitration_id, msg.is_extended_id
@@ -201,26 +201,26 @@ class ZenohBus(can.BusABC):
                 if (f_ext is None or f_ext == ext) and (can_id ^ arb) & mask == 0:
                     break
             else:
-                return
-        try:
-            self._queue.put_nowait(msg)
-        except queue.Full:
-            self.rx_overflows += 1
-            with contextlib.suppress(queue.Empty):
-                self._queue.get_nowait()
-            with contextlib.suppress(queue.Full):
-                self._queue.put_nowait(msg)
+                return None
+        return msg
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
-        try:
-            if timeout is not None and timeout <= 0:
-                return self._queue.get_nowait(), True
-            return self._queue.get(timeout=timeout), True
-        except queue.Empty:
-            return None, True
+        try_recv = self._subscriber.try_recv
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            sample = try_recv()
+            while sample is not None:
+                msg = self._take(sample)
+                if msg is not None:
+                    return msg, True
+                sample = try_recv()
+            if deadline is not None and time.monotonic() >= deadline:
+                return None, True
+            # only with a timeout (never on the loop's non-blocking drain): poll
+            time.sleep(2e-4)
 
     def _apply_filters(self, filters: Any) -> None:
-        """Filters act in the zenoh callback (error frames always pass, as on SocketCAN)."""
+        """Filters act in ``recv`` (error frames always pass, as on SocketCAN)."""
         if not filters:
             self._flt = None
             return

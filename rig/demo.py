@@ -35,6 +35,7 @@ class DemoScenario:
     hold_s: float = 2.5  # after the step
     back_s: float = 2.0  # after the step back to 0
     ready_timeout_s: float = 20.0
+    rt_priority: int = 80  # SCHED_FIFO priority of both loop threads; 0 = off
 
 
 @dataclass(frozen=True)
@@ -122,10 +123,21 @@ def run_demo(out_dir: Path, scenario: DemoScenario, transport: str = "auto",
     bus_set = (["--set", "bus.interface=\"socketcan\"", "--set", "bus.channel=\"vcan0\""]
                if transport == "vcan" else [])
     rec_dir = out_dir / "recordings"
+    # The plant's loop on one core, the daemon's on the other (issue 5: "with the plant
+    # simulator on the other core"), where the machine has two; both loop threads
+    # under SCHED_FIFO where the operating system allows it (root, or RLIMIT_RTPRIO as
+    # deploy/rig-daemon.service sets): on a shared 2-core machine a normal-priority loop
+    # thread is preempted by its own and the other process's helper threads. Where it
+    # is refused, the processes say so (in their logs) and run without it.
+    rt = (["--set", f"loop.sched_fifo_priority={scenario.rt_priority}"]
+          if scenario.rt_priority else [])
+    two = (os.cpu_count() or 1) >= 2
     plant_cmd = [*RIG, "plant", "--quiet", *bus_set,
-                 "--set", f"plant_sim.roller.v_R={scenario.v_R}"]
+                 "--set", f"plant_sim.roller.v_R={scenario.v_R}", *rt,
+                 *(["--set", "loop.cpu_affinity=[0]"] if two else [])]
     daemon_cmd = [*RIG, "run", *bus_set, "--set", f"recorder.directory=\"{rec_dir}\"",
-                  "--set", "recorder.default_tag=\"demo\""]
+                  "--set", "recorder.default_tag=\"demo\"", *rt,
+                  *(["--set", "loop.cpu_affinity=[1]"] if two else [])]
     cfg = load_rig_config(None, [a for a in bus_set if a != "--set"])
     progress = _Progress()
     plant_log = (out_dir / "plant.log").open("w")
@@ -205,10 +217,7 @@ def run_demo(out_dir: Path, scenario: DemoScenario, transport: str = "auto",
         hold(scenario.back_s, "step back")
         command("disable")
         hold(0.3, "disabled")
-        ans = client.command("record", {"action": "stop"})
-        if ans.get("path"):
-            recording = Path(ans["path"])
-        say(f"demo: recording stopped: {ans.get('reason', '')}")
+        # the daemon stops its loop, then closes the recording, on SIGTERM (below)
         for s in subs:
             s.undeclare()
     finally:

@@ -15,7 +15,7 @@ from __future__ import annotations
 import base64
 import dataclasses
 import json
-from collections.abc import Iterator, Mapping
+from collections.abc import Collection, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -230,7 +230,27 @@ def _decode(msg: Message, ch: Channel, path: Path) -> dict[str, Any]:
 
 def read_info(path: str | Path) -> LogInfo:
     """Channels, counts, duration, drops, transitions and faults of a recording."""
+    return scan_log(path).info
+
+
+@dataclasses.dataclass(frozen=True)
+class LogScan:
+    """One pass over a recording: its info, the decoded messages of the topics asked
+    for (in file order, per topic) and the attachments' data by name."""
+
+    info: LogInfo
+    messages: dict[str, list[LogMessage]]
+    attachments: dict[str, bytes]
+
+
+def scan_log(path: str | Path, topics: Collection[str] = ()) -> LogScan:
+    """Read a recording once: :func:`read_info`'s summary plus the decoded messages of
+    ``topics`` and every attachment (what replay needs, without three passes). Messages
+    of other topics are counted but not decoded. Works on killed recordings."""
     scan = _Scan(path)
+    want = set(topics)
+    collected: dict[str, list[LogMessage]] = {t: [] for t in want}
+    wanted_ids: dict[int, list[LogMessage]] = {}
     counts: dict[int, list[int]] = {}
     transitions: list[LogMessage] = []
     faults: list[LogMessage] = []
@@ -243,7 +263,13 @@ def read_info(path: str | Path) -> LogInfo:
                 special[rec.id] = info.schema_name
             elif rec.topic == RECORDER_STATUS_TOPIC:
                 special[rec.id] = RECORDER_STATUS_TOPIC
+            if rec.topic in want:
+                wanted_ids[rec.id] = collected[rec.topic]
             continue
+        sink = wanted_ids.get(rec.channel_id)
+        if sink is not None:
+            sink.append(LogMessage(scan.channels[rec.channel_id].topic, rec.log_time,
+                                   _decode(rec, scan.channels[rec.channel_id], scan.path)))
         c = counts.get(rec.channel_id)
         if c is None:
             counts[rec.channel_id] = [1, rec.log_time, rec.log_time]
@@ -277,7 +303,7 @@ def read_info(path: str | Path) -> LogInfo:
     elif last_status is not None:
         drops, invalid = int(last_status["dropped"]), int(last_status["invalid"])
         source = "last recorder status message (recording did not stop cleanly)"
-    return LogInfo(
+    log_info = LogInfo(
         path=str(scan.path),
         complete=scan.complete,
         truncated_reason=scan.truncated_reason,
@@ -293,6 +319,8 @@ def read_info(path: str | Path) -> LogInfo:
         transitions=tuple(transitions),
         faults=tuple(faults),
     )
+    return LogScan(info=log_info, messages=collected,
+                   attachments={k: bytes(v.data) for k, v in scan.attachments.items()})
 
 
 def iter_messages(path: str | Path, topic: str | None = None) -> Iterator[LogMessage]:

@@ -160,7 +160,8 @@ def load_replay_log(path: str | Path) -> ReplayLog:
     Raises :class:`LogFormatError` naming the missing channel(s), field or attachment.
     """
     p = Path(path)
-    info = logread.read_info(p)
+    scan = logread.scan_log(p, REQUIRED)  # one pass: info, the needed topics, attachments
+    info = scan.info
     topics = {c.topic: c for c in info.channels}
     missing = [t for t in REQUIRED if t not in topics]
     if missing:
@@ -176,8 +177,14 @@ def load_replay_log(path: str | Path) -> ReplayLog:
     empty = [t for t in REQUIRED if topics[t].count == 0]
     if empty:
         raise LogFormatError(f"{p}: channel(s) {', '.join(empty)} hold no message")
+    raw = scan.attachments.get("config.json")
+    if raw is None:
+        raise LogFormatError(
+            f"{p}: no attachment 'config.json'; attachments are "
+            f"{', '.join(scan.attachments) or 'none'}"
+        )
     try:
-        config = json.loads(logread.read_attachment(p, "config.json"))
+        config = json.loads(raw)
     except ValueError as exc:
         raise LogFormatError(f"{p}: attachment config.json is not JSON: {exc}") from exc
     if not isinstance(config, dict):
@@ -188,15 +195,14 @@ def load_replay_log(path: str | Path) -> ReplayLog:
     for t, names in REQUIRED.items():
         for f in names:
             columns[t][f] = []
-    for m in logread.iter_messages(p):
-        cols = columns.get(m.topic)
-        if cols is None:
-            continue
-        cols["t_ns"].append(m.log_time_ns)
-        data = m.data
-        for f, lst in cols.items():
-            if f != "t_ns":
-                lst.append(data.get(f))
+    for topic, msgs in scan.messages.items():
+        cols = columns[topic]
+        for m in msgs:
+            cols["t_ns"].append(m.log_time_ns)
+            data = m.data
+            for f, lst in cols.items():
+                if f != "t_ns":
+                    lst.append(data.get(f))
     return _join(p, columns, params, config, info.drops)
 
 

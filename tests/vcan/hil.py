@@ -45,6 +45,7 @@ import subprocess
 import sys
 import threading
 import time
+import tomllib
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -274,6 +275,7 @@ class HilRig:
         self.plant: RigProcess | None = None
         self.daemon: RigProcess | None = None
         self.client: OperatorClient | None = None
+        self._sub: Any = None
         self._fault_session: Any = None
         try:
             self.plant = RigProcess("rig plant", self.plant_argv, settings.workdir, scale)
@@ -283,6 +285,11 @@ class HilRig:
             self.plant.wait_for("plant: ", start_s)
             self.daemon.wait_for("rig daemon running", start_s)
             self.client = OperatorClient(OperatorConfig(), (f"tcp/127.0.0.1:{self.op_port}",))
+            # The published telemetry (20 Hz of the daemon's clock) is cheap; a status
+            # query computes loop percentiles beside the loop, so it is not polled.
+            self._latest: dict[str, Any] = {}
+            self._got = threading.Event()
+            self._sub = self.client.subscribe("telemetry/state", self._on_telemetry)
             self._fault_session = open_session(
                 ZenohSessionConfig(connect=(f"tcp/127.0.0.1:{self.cmd_port}",))
             )
@@ -299,9 +306,20 @@ class HilRig:
         assert self.client is not None
         return self.client.status(5.0)
 
+    def _on_telemetry(self, doc: dict[str, Any]) -> None:
+        self._latest = doc
+        self._got.set()
+
     def telemetry(self) -> dict[str, Any]:
-        tel: dict[str, Any] = self.status()["telemetry"]
-        return tel
+        """The newest published telemetry (state, fault, torques, references, y)."""
+        if not self._got.wait(self.s.seconds(1.0) + 10.0):
+            raise AssertionError(f"no telemetry from the daemon\n{self.describe()}")
+        return self._latest
+
+    def fresh_telemetry(self) -> dict[str, Any]:
+        """Telemetry published after this call."""
+        self._got.clear()
+        return self.telemetry()
 
     def fault(self, kind: str, frame: str | None = None, duration: float = 0.0) -> str:
         """Inject a fault in the plant now; returns the plant's answer."""
@@ -311,7 +329,7 @@ class HilRig:
                           Fault(None, FaultKind(kind), duration, frame), timeout_s=5.0)
 
     def wait(self, what: str, pred: Callable[[dict[str, Any]], bool], timeout_s: float,
-             poll_s: float = 0.05) -> dict[str, Any]:
+             poll_s: float = 0.02) -> dict[str, Any]:
         """Poll the daemon's telemetry until ``pred`` holds; AssertionError on timeout."""
         deadline = time.monotonic() + timeout_s
         tel: dict[str, Any] = {}
@@ -331,14 +349,13 @@ class HilRig:
         deadline = time.monotonic() + timeout_s
         last: dict[str, Any] = {}
         while time.monotonic() < deadline:
-            state = self.telemetry()["state"]
+            state = self.fresh_telemetry()["state"]
             if state == "RUNNING":
                 return
             if state in ("FAULT", "ESTOP"):
                 last = self.command("reset")
             elif state == "READY":
                 last = self.command("enable")
-            time.sleep(0.05)
         raise AssertionError(f"not RUNNING within {timeout_s:.1f} s; last answer {last}\n"
                              f"{self.describe()}")
 
@@ -354,7 +371,7 @@ class HilRig:
         """End both processes (their groups), close the zenoh sessions and the monitor.
         Safe after a failed start; returns the exit statuses."""
         codes: dict[str, int | None] = {}
-        for attr in ("client", "_fault_session"):
+        for attr in ("_sub", "client", "_fault_session"):
             obj = getattr(self, attr)
             setattr(self, attr, None)
             if obj is not None:
@@ -386,11 +403,12 @@ class HilRig:
 def start_running(rig: HilRig, s: HilSettings, enable_ramp_s: float) -> None:
     """RUNNING with the enable ramp (``enable_ramp_s`` [s], config/safety.toml) done."""
     rig.run_from_any_state(s.seconds(1.0) + 5.0)
-    tau_max = float(rig.status()["limits"]["tau_max_Nm"])
+    tau_max = float(tomllib.loads((REPO / "config" / "control.toml").read_text())
+                    ["controller"]["tau_max"])
     rig.wait("torque limit at tau_max after the enable ramp",
              lambda t: t["torque_limit_Nm"] >= 0.999 * tau_max or t["state"] != "RUNNING",
              s.seconds(enable_ramp_s + 0.5))
-    tel = rig.telemetry()
+    tel = rig.fresh_telemetry()
     assert tel["state"] == "RUNNING", f"{tel}\n{rig.describe()}"
 
 

@@ -137,7 +137,7 @@ def test_closed_loop_tracks_a_2mm_step(pairs: Pairs, settings: HilSettings) -> N
                 settled_at = (last_out - t_cmd) * k
                 break
         frames = mon.since(0)
-    tel = rig.telemetry()
+    tel = rig.fresh_telemetry()
     ys = [((t - t_cmd) * k, b, y) for t, b, y in laser_y(db, frames) if t > t_cmd]
     late = [(t, b, y) for t, b, y in ys if settled_at is not None and t > settled_at]
     worst = max((abs(y - STEP_M) for _, _, y in late), default=float("nan"))

@@ -73,7 +73,7 @@ def capture(vcan_rate_scale: float, vcan_channel: str,
             assert ans["accepted"], ans
             time.sleep(s.seconds(1.0))  # the step settles in ~0.4 s
         logger.stop()
-        tel = rig.telemetry()
+        tel = rig.fresh_telemetry()
         assert tel["state"] == "RUNNING", f"{tel}\n{rig.describe()}"
     finally:
         codes = rig.close()

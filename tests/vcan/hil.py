@@ -212,6 +212,31 @@ sys.exit(main())
 """``python -c LAUNCH <scale> <rig arguments>``: ``rig`` on a clock slowed to ``scale``."""
 
 
+VM_HIL_FACTOR = 1.0 / 3.0
+"""In the tests/vm/run-vcan VM the HIL pair's clock runs at this fraction of
+RIG_VCAN_RATE_SCALE: that scale is sized for one Python process (~15x slower than the
+host), the HIL runs two busy real-time processes and the test on the VM's 2 CPUs. At
+0.15 (150 Hz of wall-clock time) the daemon overran 15-30 % of its cycles and the plant's
+stalls tripped the E2E watchdog within seconds (measured 2026-12-13, docs/vcan.md)."""
+
+
+def hil_scale(vcan_rate_scale: float) -> float:
+    """The HIL pair's clock scale: RIG_HIL_RATE_SCALE if set; in the VM (RIG_VM set)
+    RIG_VCAN_RATE_SCALE * :data:`VM_HIL_FACTOR`; otherwise RIG_VCAN_RATE_SCALE."""
+    raw = os.environ.get("RIG_HIL_RATE_SCALE")
+    if raw is not None:
+        try:
+            value = float(raw)
+        except ValueError:
+            value = 0.0
+        if not 0.0 < value <= 1.0:
+            raise ValueError(f"RIG_HIL_RATE_SCALE must be a number in (0, 1], got {raw!r}")
+        return value
+    if os.environ.get("RIG_VM"):
+        return vcan_rate_scale * VM_HIL_FACTOR
+    return vcan_rate_scale
+
+
 @dataclass(frozen=True)
 class HilSettings:
     """How the pair runs: clock scale, bus, working folder, extra overrides."""

@@ -40,6 +40,7 @@ from .hil import (
     crc_ok,
     data_ids,
     decode,
+    hil_scale,
     load_dbc,
     socketcan_bus,
     start_running,
@@ -89,9 +90,10 @@ class Pairs:
 @pytest.fixture(scope="module")
 def settings(vcan_rate_scale: float, vcan_channel: str,
              tmp_path_factory: pytest.TempPathFactory) -> HilSettings:
-    s = HilSettings(vcan_rate_scale, socketcan_bus(vcan_channel), tmp_path_factory.mktemp("hil"))
-    print(f"hil: plant and daemon at 1000 Hz of their clock, slowed to {vcan_rate_scale:g}: "
-          f"{s.rate_hz:g} Hz of wall-clock time, time bounds x{1 / vcan_rate_scale:.3g}")
+    scale = hil_scale(vcan_rate_scale)
+    s = HilSettings(scale, socketcan_bus(vcan_channel), tmp_path_factory.mktemp("hil"))
+    print(f"hil: plant and daemon at 1000 Hz of their clock, slowed to {scale:g}: "
+          f"{s.rate_hz:g} Hz of wall-clock time, time bounds x{1 / scale:.3g}")
     return s
 
 

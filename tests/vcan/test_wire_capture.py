@@ -39,6 +39,7 @@ from .hil import (
     REPO,
     HilRig,
     HilSettings,
+    hil_scale,
     load_dbc,
     socketcan_bus,
     start_running,
@@ -58,9 +59,10 @@ def capture(vcan_rate_scale: float, vcan_channel: str,
             tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Path, float, float]]:
     """(the .log file, the reference command's wall time, the clock scale)."""
     work = tmp_path_factory.mktemp("wire")
-    s = HilSettings(vcan_rate_scale, socketcan_bus(vcan_channel), work)
-    rate = s.rate_hz
-    print(f"hil: loops at 1000 Hz of a clock at {vcan_rate_scale:g}x: {rate:g} Hz wall")
+    scale = hil_scale(vcan_rate_scale)
+    s = HilSettings(scale, socketcan_bus(vcan_channel), work)
+    print(f"hil: plant and daemon at 1000 Hz of their clock, slowed to {scale:g}: "
+          f"{s.rate_hz:g} Hz of wall-clock time")
     log = work / "capture.log"
     rig = HilRig(s)
     try:
@@ -78,7 +80,7 @@ def capture(vcan_rate_scale: float, vcan_channel: str,
     finally:
         codes = rig.close()
     assert all(c == 0 for c in codes.values()), codes
-    yield log, t_cmd, vcan_rate_scale
+    yield log, t_cmd, scale
 
 
 def read_log(path: Path) -> list[tuple[float, int, bytes]]:

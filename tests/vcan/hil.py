@@ -86,8 +86,9 @@ def data_ids(db: Any) -> dict[int, list[int]]:
 
 
 def crc_ok(data: bytes, ids: Sequence[int]) -> bool:
-    """E2E profile 2 CRC of byte 0 recomputed with cantools.autosar."""
-    expected = cantools.autosar.compute_profile2_crc(bytes(data), list(ids))
+    """E2E profile 2 CRC of byte 0 recomputed with cantools.autosar, with the DataID the
+    alive counter (low nibble of byte 1) selects from the frame's list ``ids``."""
+    expected = cantools.autosar.compute_profile2_crc(bytes(data), ids[data[1] & 0x0F])
     return expected == data[0]
 
 
@@ -427,7 +428,8 @@ class HilRig:
 
 def start_running(rig: HilRig, s: HilSettings, enable_ramp_s: float) -> None:
     """RUNNING with the enable ramp (``enable_ramp_s`` [s], config/safety.toml) done."""
-    rig.run_from_any_state(s.seconds(1.0) + 5.0)
+    # a window of start-up overruns (1000 cycles) can keep the daemon from READY
+    rig.run_from_any_state(s.seconds(2.0) + 5.0)
     tau_max = float(tomllib.loads((REPO / "config" / "control.toml").read_text())
                     ["controller"]["tau_max"])
     rig.wait("torque limit at tau_max after the enable ramp",

@@ -126,7 +126,7 @@ def test_capture_decodes_with_cantools_and_the_dbc(capture: tuple[Path, float, f
                  if b != (a + 1) % 16]
         assert not jumps, f"{msg.name}: counter jumps {jumps[:5]}"
         bad = [k for k, (_, d) in enumerate(rows)
-               if cantools.autosar.compute_profile2_crc(d, ids) != d[0]]
+               if cantools.autosar.compute_profile2_crc(d, ids[d[1] & 0x0F]) != d[0]]
         assert not bad, f"{msg.name}: {len(bad)} bad CRCs, first at frame {bad[0]}"
         # every signal inside its DBC range
         for _, d in rows:

@@ -22,6 +22,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from drivers.can_link import BusFactory, CanLink
+from drivers.can_rig import RX_FRAMES as RIG_RX_FRAMES
+from drivers.can_rig import TX_FRAMES as RIG_TX_FRAMES
 from drivers.can_rig import WHEELS
 from drivers.codec import Codec, FrameCodec, SignalRangeError
 from drivers.e2e import E2ESender
@@ -29,17 +31,9 @@ from drivers.interface import HardwareInterface, LifecycleState, ReturnType
 from drivers.registry import BusConfig
 from rig.signals import LaserMeasurement
 
-RX_FRAMES = ("TORQUE_CMD", "CTRL_HEARTBEAT")
-TX_FRAMES = (
-    "LASER_F",
-    "LASER_R",
-    "MOTOR_FR",
-    "MOTOR_FL",
-    "MOTOR_RR",
-    "MOTOR_RL",
-    "ROLLER",
-    "PLANT_STATUS",
-)
+# the mirror image of the controller side
+RX_FRAMES = RIG_TX_FRAMES
+TX_FRAMES = RIG_RX_FRAMES
 
 
 @dataclass(frozen=True, slots=True)

@@ -25,6 +25,7 @@ from drivers.codec import Codec, SignalRangeError
 from drivers.e2e import E2ECounts
 from drivers.interface import HardwareInterface, LifecycleState, ReturnType
 from drivers.registry import BusConfig
+from rig.safety import State
 from rig.signals import LaserMeasurement, TorqueCommand
 
 WHEELS = ("fr", "fl", "rr", "rl")
@@ -73,15 +74,9 @@ class _TapBus:
         return getattr(self._bus, name)
 
 
-class CtrlState(IntEnum):
-    """Controller safety state, as the DBC value table of CTRL_HEARTBEAT.ctrl_state."""
-
-    DISABLED = 0
-    READY = 1
-    RUNNING = 2
-    QUICKSTOP = 3
-    FAULT = 4
-    ESTOP = 5
+CtrlState = State
+"""Controller safety state in CTRL_HEARTBEAT.ctrl_state: the safety machine's states,
+whose values are the DBC's value table (tests/test_can_rig.py checks both agree)."""
 
 
 class ConverterState(IntEnum):

@@ -50,7 +50,7 @@ from control.cascade import (
     step,
 )
 from drivers.can_link import BusFactory
-from drivers.can_rig import CtrlState, RigCanInterface, RigHealth
+from drivers.can_rig import RigCanInterface, RigHealth
 from drivers.codec import Codec
 from drivers.registry import BusConfig
 from drivers.zenoh_session import ZenohSessionConfig
@@ -108,8 +108,6 @@ NO_MEASUREMENT = LaserMeasurement(_NAN, _NAN, _NAN, _NAN)
 """What the controller and the watchdogs see before both lasers have sent a valid frame
 (NaN: out of range for the safety machine, zero torque from the controller)."""
 
-_CTRL_STATES = tuple(CtrlState(int(s)) for s in State)
-"""Safety state value -> the heartbeat's CtrlState (the same numbers, docs/safety.md)."""
 
 
 # ---------------------------------------------------------------------------- config
@@ -571,7 +569,7 @@ class DaemonCycle:
         iface = self.iface
         out = self.safety_out
         state = out.state if out is not None else State.DISABLED
-        iface.set_heartbeat(_CTRL_STATES[state], self.stats.overruns_total)
+        iface.set_heartbeat(state, self.stats.overruns_total)
         iface.write(t, dt, self.command)
         rx = self.laser_rx_ns
         self.latency_ns = self.torque_tx_ns - rx if rx else -1

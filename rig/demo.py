@@ -152,6 +152,7 @@ def run_demo(out_dir: Path, scenario: DemoScenario, transport: str = "auto",
     client: OperatorClient | None = None
     recording: Path | None = None
     t0 = time.monotonic()
+    failure: RigError | None = None
     try:
         client = OperatorClient(cfg.operator)
         subs = [client.subscribe("telemetry/state", progress.on_state),
@@ -162,9 +163,12 @@ def run_demo(out_dir: Path, scenario: DemoScenario, transport: str = "auto",
             raise RigError(f"{exc}; see {out_dir}/daemon.log") from exc
         say(f"demo: daemon answering after {time.monotonic() - t0:.1f} s")
 
-        def hold(seconds: float, phase: str) -> None:
+        def hold(seconds: float, phase: str, running: bool = False) -> None:
             end = time.monotonic() + seconds
             while True:
+                if running and progress.snapshot().get("state") == "FAULT":
+                    raise RigError(f"the rig went to FAULT during '{phase}': "
+                                   f"{progress.snapshot().get('fault')}; torque is zero")
                 for name, log, proc in (("plant simulator", "plant", plant),
                                         ("daemon", "daemon", daemon)):
                     if proc.poll() is not None:
@@ -180,6 +184,9 @@ def run_demo(out_dir: Path, scenario: DemoScenario, transport: str = "auto",
         def wait_state(want: str, timeout: float) -> None:
             end = time.monotonic() + timeout
             while progress.snapshot().get("state") != want:
+                if progress.snapshot().get("state") == "FAULT":
+                    raise RigError(f"the daemon is in FAULT: {progress.snapshot().get('fault')}; "
+                                   f"see {out_dir}/daemon.log")
                 if time.monotonic() > end:
                     why = ""
                     try:
@@ -208,18 +215,34 @@ def run_demo(out_dir: Path, scenario: DemoScenario, transport: str = "auto",
         rec = status.get("recorder", {})
         if rec.get("path"):
             recording = Path(rec["path"])
-        wait_state("READY", scenario.ready_timeout_s)
+        # As an operator would: a fault before the start (a watchdog that tripped while
+        # the two processes came up) is shown, reset, and waited out, a few times.
+        for attempt in range(4):
+            try:
+                wait_state("READY", scenario.ready_timeout_s if attempt == 0 else 5.0)
+                break
+            except RigError:
+                doc = progress.snapshot()
+                if doc.get("state") != "FAULT" or attempt == 3:
+                    raise
+                say(f"demo: the daemon is in FAULT before the start ({doc.get('fault', '')}); "
+                    "resetting it")
+                ans = client.command("reset")
+                say(f"demo: reset -> {'accepted' if ans.get('accepted') else 'refused'}: "
+                    f"{ans.get('reason', '')}")
         command("enable")
-        hold(scenario.settle_s, "running")
+        hold(scenario.settle_s, "running", running=True)
         command("ref", {"y": scenario.step_y, "bridge": "both"})
-        hold(scenario.hold_s, "step +2 mm" if scenario.step_y == 0.002 else "step")
+        hold(scenario.hold_s, "step", running=True)
         command("ref", {"y": 0.0, "bridge": "both"})
-        hold(scenario.back_s, "step back")
+        hold(scenario.back_s, "step back", running=True)
         command("disable")
         hold(0.3, "disabled")
         # the daemon stops its loop, then closes the recording, on SIGTERM (below)
         for s in subs:
             s.undeclare()
+    except RigError as exc:
+        failure = exc
     finally:
         if client is not None:
             client.close()
@@ -228,6 +251,14 @@ def run_demo(out_dir: Path, scenario: DemoScenario, transport: str = "auto",
         plant_log.close()
         daemon_log.close()
         say(f"demo: daemon exited with {rc_d}, plant simulator with {rc_p}")
+    if failure is not None:
+        # leave the plot of what was recorded: it shows where the run went wrong
+        if recording is not None and recording.exists():
+            try:
+                _summarise(recording, out_dir, scenario, tuple(progress.transitions), say)
+            except (RigError, ValueError, KeyError) as exc:
+                say(f"demo: no plot of the failed run: {exc}")
+        raise failure
     return _summarise(recording, out_dir, scenario, tuple(progress.transitions), say)
 
 

@@ -62,6 +62,15 @@ STATES = ("DISABLED", "READY", "RUNNING", "QUICKSTOP", "FAULT", "ESTOP")
 """ctrl_state values of CTRL_HEARTBEAT (config/rig.dbc VAL_ 144)."""
 
 
+def report(config: Any, text: str) -> None:
+    """Print ``text`` past pytest's output capture (the rate and the measured figures
+    show in a plain ``pytest -q`` run too)."""
+    capman = config.pluginmanager.getplugin("capturemanager")
+    ctx = capman.global_and_fixture_disabled() if capman is not None else contextlib.nullcontext()
+    with ctx:
+        print(f"\nhil: {text}", flush=True)
+
+
 def free_port() -> int:
     """A TCP port free on 127.0.0.1 right now."""
     with socket.socket() as s:
@@ -409,16 +418,17 @@ class HilRig:
         return codes
 
     @contextlib.contextmanager
-    def capture(self, names: Sequence[str] = (),
-                extra: Sequence[can.Listener] = ()) -> Iterator[WireMonitor]:
+    def capture(self, names: Sequence[str] = (), extra: Sequence[can.Listener] = (),
+                monitor: bool = True) -> Iterator[WireMonitor]:
         """A socketcan monitor on the pair's channel while the block runs: kernel
         filters for the frames ``names`` (all frames if empty), plus ``extra``
-        listeners (e.g. a ``can.Logger``)."""
+        listeners (e.g. a ``can.Logger``); ``monitor=False`` keeps only those (less CPU
+        beside the two loops in the VM)."""
         filters = [{"can_id": self.ids[n], "can_mask": 0x7FF, "extended": False}
                    for n in names] or None
         bus = can.Bus(interface="socketcan", channel=self.channel, can_filters=filters)
         mon = WireMonitor()
-        notifier = can.Notifier(bus, [mon, *extra], timeout=0.05)
+        notifier = can.Notifier(bus, [mon, *extra] if monitor else list(extra), timeout=0.05)
         try:
             yield mon
         finally:

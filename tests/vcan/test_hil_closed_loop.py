@@ -44,6 +44,7 @@ from .hil import (
     decode,
     hil_scale,
     load_dbc,
+    report,
     socketcan_bus,
     start_running,
 )
@@ -64,8 +65,9 @@ SAFETY = tomllib.loads((REPO / "config" / "safety.toml").read_text())["safety"]
 class Pairs:
     """One plant+daemon pair at a time; a FAULT makes it unusable (``dirty``)."""
 
-    def __init__(self, settings: HilSettings) -> None:
+    def __init__(self, settings: HilSettings, config: Any) -> None:
         self.settings = settings
+        self.config = config
         self.rig: HilRig | None = None
         self.dirty = False
         self.started = 0
@@ -78,7 +80,7 @@ class Pairs:
             self.rig = HilRig(self.settings)
             self.dirty = False
             self.started += 1
-            print(f"hil: pair {self.started} up in {time.monotonic() - t0:.1f} s")
+            report(self.config, f"pair {self.started} up in {time.monotonic() - t0:.1f} s")
         return self.rig
 
     def close(self) -> None:
@@ -90,18 +92,18 @@ class Pairs:
 
 
 @pytest.fixture(scope="module")
-def settings(vcan_rate_scale: float, vcan_channel: str,
+def settings(vcan_rate_scale: float, vcan_channel: str, pytestconfig: pytest.Config,
              tmp_path_factory: pytest.TempPathFactory) -> HilSettings:
     scale = hil_scale(vcan_rate_scale)
     s = HilSettings(scale, socketcan_bus(vcan_channel), tmp_path_factory.mktemp("hil"))
-    print(f"hil: plant and daemon at 1000 Hz of their clock, slowed to {scale:g}: "
-          f"{s.rate_hz:g} Hz of wall-clock time, time bounds x{1 / scale:.3g}")
+    report(pytestconfig, f"plant and daemon at 1000 Hz of their clock, slowed to {scale:g}: "
+           f"{s.rate_hz:g} Hz of wall-clock time, time bounds x{1 / scale:.3g}")
     return s
 
 
 @pytest.fixture(scope="module")
-def pairs(settings: HilSettings) -> Iterator[Pairs]:
-    p = Pairs(settings)
+def pairs(settings: HilSettings, pytestconfig: pytest.Config) -> Iterator[Pairs]:
+    p = Pairs(settings, pytestconfig)
     try:
         yield p
     finally:
@@ -153,7 +155,7 @@ def test_closed_loop_tracks_a_2mm_step(pairs: Pairs, settings: HilSettings) -> N
                f"command (bound {SETTLE_S:g} s; times of the plant's clock); worst |y - 2 mm| "
                f"after that {worst * 1e6:.1f} um over {len(late)} laser frames; torque at its "
                f"limit in {at_limit} of {len(torques)} TORQUE_CMD frames; state {tel['state']}")
-    print(f"hil: {summary}")
+    report(pairs.config, summary)
     assert tel["state"] == "RUNNING", f"{summary}\n{rig.describe()}"
     assert settled_at is not None and settled_at <= SETTLE_S, f"{summary}\n{rig.describe()}"
     assert len(late) >= HOLD_S * 1000.0, summary  # both lasers, 1 ms each, half of them
@@ -257,7 +259,7 @@ def test_fault_drives_the_daemon_to_fault_with_zero_torque(
                f"cycle that could first see the {'last valid' if kind == 'drop' else 'decisive'}"
                f" frame; bound {bound} (+1 for a frame arriving just after read), at "
                f"1 kHz of the daemon's clock = {bound + 1} ms)")
-    print(f"hil: {summary}")
+    report(pairs.config, summary)
     assert cause in tel["fault"], summary
     assert n <= bound + 1, summary
     if kind == "drop":  # not early either (-1: delivery order across CPUs)

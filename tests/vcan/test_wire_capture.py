@@ -41,6 +41,7 @@ from .hil import (
     HilSettings,
     hil_scale,
     load_dbc,
+    report,
     socketcan_bus,
     start_running,
 )
@@ -55,20 +56,20 @@ LINE = re.compile(r"^\((\d+\.\d+)\) (\S+) ([0-9A-F]{3})#([0-9A-F]*)$")
 
 
 @pytest.fixture(scope="module")
-def capture(vcan_rate_scale: float, vcan_channel: str,
+def capture(vcan_rate_scale: float, vcan_channel: str, pytestconfig: pytest.Config,
             tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Path, float, float]]:
     """(the .log file, the reference command's wall time, the clock scale)."""
     work = tmp_path_factory.mktemp("wire")
     scale = hil_scale(vcan_rate_scale)
     s = HilSettings(scale, socketcan_bus(vcan_channel), work)
-    print(f"hil: plant and daemon at 1000 Hz of their clock, slowed to {scale:g}: "
-          f"{s.rate_hz:g} Hz of wall-clock time")
+    report(pytestconfig, f"plant and daemon at 1000 Hz of their clock, slowed to {scale:g}: "
+           f"{s.rate_hz:g} Hz of wall-clock time")
     log = work / "capture.log"
     rig = HilRig(s)
     try:
         start_running(rig, s, float(SAFETY["enable_ramp_s"]))
         logger = can.Logger(str(log))
-        with rig.capture((), extra=[logger]):
+        with rig.capture((), extra=[logger], monitor=False):
             time.sleep(s.seconds(0.3))
             t_cmd = time.time()
             ans = rig.command("ref", {"y": STEP_M, "bridge": "both", "relative": False})
@@ -92,7 +93,8 @@ def read_log(path: Path) -> list[tuple[float, int, bytes]]:
     return out
 
 
-def test_capture_decodes_with_cantools_and_the_dbc(capture: tuple[Path, float, float]) -> None:
+def test_capture_decodes_with_cantools_and_the_dbc(capture: tuple[Path, float, float],
+                                                   pytestconfig: pytest.Config) -> None:
     log, t_cmd, scale = capture
     frames = read_log(log)
     db = load_dbc()
@@ -103,7 +105,7 @@ def test_capture_decodes_with_cantools_and_the_dbc(capture: tuple[Path, float, f
     assert set(by_id) == set(names), (
         f"ids on the wire {sorted(map(hex, by_id))}, DBC {sorted(map(hex, names))}")
     period = 1e-3 / scale  # one loop cycle in wall-clock time
-    report = []
+    periods: list[str] = []
     for fid, rows in sorted(by_id.items()):
         msg = db.get_message_by_frame_id(fid)
         ids = [int(x) for x in str(msg.dbc.attributes["E2EDataIDList"].value).split(",")]
@@ -116,10 +118,10 @@ def test_capture_decodes_with_cantools_and_the_dbc(capture: tuple[Path, float, f
         assert len(gaps) >= 20, f"{msg.name}: only {len(gaps)} gaps captured"
         median = statistics.median(gaps)
         mean = (rows[-1][0] - rows[0][0]) / len(gaps)
-        report.append(f"{msg.name} median {median * 1e3:.2f} ms mean {mean * 1e3:.2f} ms "
+        periods.append(f"{msg.name} median {median * 1e3:.2f} ms mean {mean * 1e3:.2f} ms "
                       f"(expected {expected * 1e3:.2f})")
-        assert abs(median - expected) <= period + 1e-4, report[-1]
-        assert abs(mean - expected) <= 0.15 * expected, report[-1]
+        assert abs(median - expected) <= period + 1e-4, periods[-1]
+        assert abs(mean - expected) <= 0.15 * expected, periods[-1]
         # counters +1 mod 16, CRCs by cantools.autosar
         counters = [d[1] & 0x0F for _, d in rows]
         jumps = [(k, a, b) for k, (a, b) in enumerate(itertools.pairwise(counters))
@@ -134,7 +136,7 @@ def test_capture_decodes_with_cantools_and_the_dbc(capture: tuple[Path, float, f
             for sig in msg.signals:
                 v = values[sig.name]
                 assert sig.minimum <= v <= sig.maximum, f"{msg.name}.{sig.name} = {v}"
-    print("hil: " + "; ".join(report))
+    report(pytestconfig, "; ".join(periods))
 
     def signal(name: str, sig: str, scaling: bool = True) -> list[tuple[float, float]]:
         fid = db.get_message_by_name(name).frame_id

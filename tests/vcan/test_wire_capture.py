@@ -51,8 +51,9 @@ pytestmark = pytest.mark.vcan
 STEP_M = 0.002
 SAFETY = tomllib.loads((REPO / "config" / "safety.toml").read_text())["safety"]
 PLANT_SIM = tomllib.loads((REPO / "config" / "plant-sim.toml").read_text())["plant_sim"]
-LINE = re.compile(r"^\((\d+\.\d+)\) (\S+) ([0-9A-F]{3})#([0-9A-F]*)$")
-"""candump -L: ``(seconds.micros) interface id#data`` (standard ids, classic frames)."""
+LINE = re.compile(r"^\((\d+\.\d+)\) (\S+) ([0-9A-F]{3})#([0-9A-F]*)(?: [RT])?$")
+"""candump -L: ``(seconds.micros) interface id#data``, standard ids and classic frames,
+with the direction flag (R/T) that newer candump and python-can 4.6 append."""
 
 
 @pytest.fixture(scope="module")

@@ -375,6 +375,10 @@ class DaemonCycle:
         self.reference = LateralReference(0.0, 0.0)
         self.measurement = NO_MEASUREMENT
         self.safety_out: SafetyOutput | None = None
+        # stuck-sensor watchdog input: repeated laser values per bridge (update())
+        self.frozen_f = 0
+        self.frozen_r = 0
+        self.last_y_f = self.last_psi_f = self.last_y_r = self.last_psi_r = _NAN
         self.ctrl_out: CascadeOutput | None = None
         self.command: TorqueCommand = ZERO_TORQUE
         self.health: RigHealth | None = None
@@ -470,6 +474,22 @@ class DaemonCycle:
                 motor_t = r.last_ok_t
         inv = self.inv_period
         stats = self.stats
+        # stuck-sensor counts: fresh frames repeating the previous frame's y and psi
+        # exactly, while the controller acts (docs/safety.md)
+        prev = self.safety_out
+        acting = prev is not None and prev.controller_active
+        if iface.laser_cycles_f == 0:
+            same = m.y_f == self.last_y_f and m.psi_f == self.last_psi_f
+            self.frozen_f = self.frozen_f + 1 if (same and acting) else 0
+            self.last_y_f = m.y_f
+            self.last_psi_f = m.psi_f
+        if iface.laser_cycles_r == 0:
+            same = m.y_r == self.last_y_r and m.psi_r == self.last_psi_r
+            self.frozen_r = self.frozen_r + 1 if (same and acting) else 0
+            self.last_y_r = m.y_r
+            self.last_psi_r = m.psi_r
+        if not acting:
+            self.frozen_f = self.frozen_r = 0
         inputs = SafetyInputs(
             iface.laser_cycles_f,
             iface.laser_cycles_r,
@@ -483,6 +503,8 @@ class DaemonCycle:
             int((t - motor_t) * inv + 1e-6),
             4 in iface.conv_state,
             stats.window_overruns,
+            self.frozen_f,
+            self.frozen_r,
         )
 
         # 3. Safety, then the controller (enabled and limit from the safety output).

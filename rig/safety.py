@@ -72,6 +72,9 @@ class SafetyConfig:
     converter_heartbeat_timeout_cycles: FAULT when the oldest converter heartbeat is
         this old [cycles].
     overrun_limit: FAULT when the loop's overruns in its overrun window are above this.
+    laser_frozen_cycles: FAULT when a bridge's laser frames have repeated the same y and
+        psi this many times in a row while the controller acts (a stuck sensor sends
+        valid frames with no new information); 0 switches the check off [frames].
     enable_ramp_s: time of the torque-limit ramp from 0 to the actuator limit [s].
     quickstop_ramp_s: time the quickstop ramp takes from the full actuator limit to
         0 [s]; a lower limit ramps down at the same rate, so in proportionally less time.
@@ -88,6 +91,7 @@ class SafetyConfig:
     overrun_limit: int = bounded(ge=0)
     enable_ramp_s: float = bounded(ge=0.0, le=60.0, unit="s")
     quickstop_ramp_s: float = bounded(ge=0.0, le=60.0, unit="s")
+    laser_frozen_cycles: int = bounded(ge=0, le=100_000, unit="frames", default=0)
 
 
 def load_safety_config(path: str | Path | None = None, table: str = "safety") -> SafetyConfig:
@@ -117,6 +121,9 @@ class SafetyInputs:
     converter_fault: a converter reports a fault state.
     loop_overruns: loop overruns in the loop's overrun window
         (:attr:`rig.loopstats.LoopStats.window_overruns`).
+    laser_frozen_f, laser_frozen_r: consecutive valid laser frames of each bridge whose
+        y and psi repeated the previous frame's exactly, counted while the controller
+        acts (0 otherwise) [frames].
     """
 
     laser_age_f: int
@@ -131,6 +138,8 @@ class SafetyInputs:
     converter_heartbeat_age: int
     converter_fault: bool
     loop_overruns: int
+    laser_frozen_f: int = 0
+    laser_frozen_r: int = 0
 
 
 @dataclass(frozen=True, slots=True)
@@ -295,6 +304,14 @@ class SafetyMachine:
             return (
                 f"no valid laser frame from the rear bridge for {inputs.laser_age_r} "
                 f"cycles (limit {c.laser_timeout_cycles})"
+            )
+        n = c.laser_frozen_cycles
+        if n and (inputs.laser_frozen_f >= n or inputs.laser_frozen_r >= n):
+            which = "front" if inputs.laser_frozen_f >= n else "rear"
+            count = max(inputs.laser_frozen_f, inputs.laser_frozen_r)
+            return (
+                f"laser values of the {which} bridge repeated in {count} frames in a row "
+                f"(limit {n}): stuck sensor"
             )
         if inputs.e2e_failures > c.e2e_failure_limit:
             return (

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import math
+import random
 import uuid
 from collections.abc import Iterator
 from pathlib import Path
@@ -50,6 +51,8 @@ class FakePlant:
     Per bridge i: the yaw angle lags ``gain_psi * tau_i`` with time constant ``tau_s``
     and the lateral displacement lags ``gain_y * psi_i`` with the same constant; every
     frame of the DBC is sent when due. ``lasers = False`` stops the laser frames only.
+    The lasers read with noise like the real ones (1 um and 10 urad rms, seeded), so
+    the stuck-sensor watchdog sees live sensors.
     Called as ``plant(t, dt)`` at the start of the daemon's read.
     """
 
@@ -65,6 +68,8 @@ class FakePlant:
         self.y = [0.0, 0.0]
         self.lasers = True
         self.torques: list[tuple[float, float]] = []
+        self.rng = random.Random(7)
+        self.stuck = False  # a stuck sensor: valid frames, the values held
 
     def __call__(self, t: float, dt: float) -> None:
         p = self.iface
@@ -76,8 +81,13 @@ class FakePlant:
             self.psi[i] += a * (self.gain_psi * tau[i] - self.psi[i])
             self.y[i] += a * (self.gain_y * self.psi[i] - self.y[i])
         if self.lasers:
+            g = self.rng.gauss
+            if not self.stuck:
+                self.reading = LaserMeasurement(
+                    self.y[0] + g(0.0, 1e-6), self.psi[0] + g(0.0, 1e-5),
+                    self.y[1] + g(0.0, 1e-6), self.psi[1] + g(0.0, 1e-5))
             p.write(t, dt, PlantOutputs(
-                laser=LaserMeasurement(self.y[0], self.psi[0], self.y[1], self.psi[1]),
+                laser=self.reading,
                 omega=(-21.7,) * 4, tau_act=(0.0,) * 4, conv_state=(2, 2, 2, 2),
                 v_R=2.0, roller_state=2, plant_state=1, overruns=0,
                 fault_injection_active=False,
@@ -233,6 +243,31 @@ def test_laser_loss_faults_within_the_bound_with_zero_torque(rig: Rig) -> None:
     assert cmd.result.accepted, cmd.result
     rig.step()
     assert rig.out.state is State.READY  # never re-enables by itself
+
+
+def test_stuck_laser_faults_after_the_stated_number_of_repeated_frames(rig: Rig) -> None:
+    """A stuck sensor keeps sending valid frames with the same values: FAULT when
+    laser_frozen_cycles fresh frames in a row have repeated the previous one (docs/safety.md),
+    with zero torque; only while the controller acts."""
+    n = rig.cfg.safety.laser_frozen_cycles
+    assert n > 0
+    _ready(rig)
+    rig.plant.stuck = True  # at rest before enable the same values are no fault
+    rig.step(3 * n)
+    assert rig.out.state is State.READY
+    rig.plant.stuck = False
+    rig.daemon.set_reference(0.002, 0.002)
+    rig.request(Request.ENABLE)
+    rig.step(300)
+    assert rig.out.state is State.RUNNING
+    rig.plant.stuck = True  # from the next frame on, every frame repeats the last one
+    for k in range(1, n):
+        rig.step()
+        assert rig.out.state is State.RUNNING, f"faulted early, frame {k}"
+    rig.step()  # the n-th repeated frame
+    assert rig.out.state is State.FAULT
+    assert "stuck sensor" in rig.out.fault and "front" in rig.out.fault
+    assert rig.daemon.cycle.command.tau_f == 0.0 and rig.daemon.cycle.command.tau_r == 0.0
 
 
 def test_transitions_are_handed_to_the_telemetry_side(rig: Rig) -> None:

@@ -619,3 +619,17 @@ def test_recent_count_drives_the_e2e_watchdog() -> None:
 def test_recent_count_refuses_an_empty_window() -> None:
     with pytest.raises(ValueError, match="window"):
         RecentCount(0)
+
+
+def test_stuck_sensor_faults_at_exactly_n_repeated_frames() -> None:
+    cfg = dataclasses.replace(CFG, laser_frozen_cycles=10)
+    for field in ("laser_frozen_f", "laser_frozen_r"):
+        m = machine(cfg)
+        to_running(m)
+        seq = [bad(**{field: k}) for k in range(1, 13)]
+        assert _first_fault_cycle(m, seq) == 9  # the input reaching 10
+        assert "stuck sensor" in (m.step(bad(**{field: 10})).fault or "")
+    # 0 switches it off
+    m = machine(dataclasses.replace(CFG, laser_frozen_cycles=0))
+    to_running(m)
+    assert _first_fault_cycle(m, [bad(laser_frozen_f=10_000)] * 5) is None

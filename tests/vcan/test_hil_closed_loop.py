@@ -7,19 +7,17 @@ zenoh fault commands, and reads the bus itself with a third socket (tests/vcan/h
 - The closed loop tracks the 2 mm lateral step: both y (the LASER_F/LASER_R frames on
   the wire, decoded with cantools) inside 5 % of the step for HOLD_S, reached within the
   scaled settling bound.
-- Each injected fault (dropped laser frames, corrupted CRC, frozen counter) drives the
-  daemon to FAULT within its bound of docs/safety.md, counted in daemon cycles on the
-  wire (one TORQUE_CMD per cycle), with zero torque in every TORQUE_CMD frame from the
-  FAULT cycle on.
-- A stuck sensor should too (within the laser watchdog's N cycles), but no watchdog
-  detects it: a strict xfail that fails once one does.
+- Each injected fault (dropped laser frames, corrupted CRC, frozen counter, stuck
+  sensor) drives the daemon to FAULT within its bound of docs/safety.md, counted in
+  daemon cycles on the wire (one TORQUE_CMD per cycle), with zero torque in every
+  TORQUE_CMD frame from the FAULT cycle on.
 
 Both processes run their nominal 1 kHz configuration on a clock slowed by
 RIG_VCAN_RATE_SCALE (hil.py: 150 Hz of wall-clock time in the VM, 1 kHz natively); every
 wall-clock bound here is the nominal one divided by the scale. After a FAULT the
 uncontrolled plant leaves the 4 mm range within a few tenths of a second and the
-simulator has no way to put it back, so a FAULT ends a pair: the step, the stuck sensor
-(no FAULT) and the laser drop share one pair, each other fault case starts a fresh one.
+simulator has no way to put it back, so a FAULT ends a pair: each FAULT case after the
+step starts a fresh one.
 """
 
 from __future__ import annotations
@@ -198,17 +196,13 @@ def event_frame(kind: str, db: Any, frames: list[Frame], frame_id: int) -> tuple
     raise AssertionError(f"unknown case {kind}")
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "no watchdog detects a stuck laser (docs/safety.md lists none): its frames stay valid, "
-    "so the daemon keeps RUNNING on the frozen value; measured: no FAULT in 0.65 s natively"))
 def test_stuck_sensor_drives_the_daemon_to_fault(pairs: Pairs, settings: HilSettings) -> None:
-    """A laser that repeats its value should end in FAULT within the laser watchdog's
-    bound (N cycles, the same loss of information as N missing frames), with zero
-    torque. Runs before the FAULT cases: without a FAULT the pair stays usable."""
+    """A laser that repeats its value ends in FAULT within the stuck-sensor watchdog's
+    bound (laser_frozen_cycles repeated frames, docs/safety.md), with zero torque."""
     rig = pairs.get()
     start_running(rig, settings, float(SAFETY["enable_ramp_s"]))
     db = rig.db
-    n_bound = int(SAFETY["laser_timeout_cycles"])
+    n_bound = int(SAFETY["laser_frozen_cycles"])
     fid = rig.ids["LASER_F"]
     try:
         with rig.capture(("LASER_F", "TORQUE_CMD", "CTRL_HEARTBEAT")) as mon:

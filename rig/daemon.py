@@ -651,6 +651,9 @@ class Daemon:
         self.cycle = DaemonCycle(self, sim)
         self.iface.frame_tap = self.cycle.on_frame
         self.loop = Loop(self.cycle, lc, stats=self.stats, apply_rt=apply_rt)
+        loop = self.loop
+        # the writer thread works between the cycles, not during them (rig/recorder.py)
+        self.recorder.align_to_loop(lambda: loop.t0_ns, lc.period_ns)
         self._thread: threading.Thread | None = None
         self.loop_result: LoopResult | None = None
         self.loop_error = ""

@@ -125,6 +125,11 @@ class RecorderConfig:
     writer_yield_s: float = bounded(ge=0.0, le=0.01, unit="s", default=5e-5)
     """Sleep between batches while the queue is not empty (0: no yield)."""
     message_index: bool = bounded(default=False)
+    loop_gap_after_s: float = bounded(ge=0.0, le=0.1, unit="s", default=3e-4)
+    """With :meth:`Recorder.align_to_loop`: the writer works only from this long after a
+    loop deadline (the cycle's read, update and write are done by then) ..."""
+    loop_gap_before_s: float = bounded(ge=0.0, le=0.1, unit="s", default=3e-4)
+    """... until this long before the next deadline (the loop wakes up to spin then)."""
     """Write MCAP message indexes (per-message offsets after each chunk). Off: a chunk
     close costs the writer less (and stalls a waiting control loop less); readers
     still find every message through the chunk indexes."""
@@ -354,6 +359,7 @@ class Recorder:
         self._encoders: list[Callable[[int, tuple[Any, ...]], bytes] | None] = [None]
         self._topics: set[str] = set()
         self._queue: collections.deque[tuple[int, int, tuple[Any, ...]]] = collections.deque()
+        self._phase: tuple[Callable[[], int], int] | None = None
         self._capacity = self.config.queue_capacity
         self._accepting = False
         self._stop_requested = False
@@ -555,6 +561,19 @@ class Recorder:
             path = base.with_name(f"{base.stem}-{n}{base.suffix}")
             n += 1
         return path
+
+    def align_to_loop(self, t0_ns: Callable[[], int], period_ns: int) -> None:
+        """Let the writer thread work only in the gap between two control cycles.
+
+        ``t0_ns()`` gives the loop's deadline 0 on the ``time.monotonic_ns`` clock (0
+        while the loop has not started), ``period_ns`` its period. The writer then
+        encodes and writes only from ``loop_gap_after_s`` after a deadline until
+        ``loop_gap_before_s`` before the next, so it holds the GIL while the loop
+        sleeps, not while it runs: with the writer running at any time a waking loop
+        waited for the GIL after every blocking call (measured: 1 % overruns at 1 kHz
+        against 0.14 % without the recorder).
+        """
+        self._phase = (t0_ns, period_ns)
 
     def start(
         self,
@@ -810,9 +829,13 @@ class _McapFile:
         yield_s = cfg.writer_yield_s
         sleep = time.sleep
         last_flush = last_status = monotonic()
+        phase = rec._phase
+        gap = self._gap_wait if phase is not None else None
         while True:
             batch = 0
             while queue and batch < batch_max:
+                if gap is not None:
+                    gap()
                 cid, t_ns, values = popleft()
                 batch += 1
                 try:
@@ -833,6 +856,8 @@ class _McapFile:
                 self.last_t_ns = t_ns
                 self.chunk_bytes += _MESSAGE_RECORD_OVERHEAD + len(data)
                 if self.chunk_bytes >= chunk_size:
+                    if gap is not None:
+                        gap()
                     self._close_chunk()
                     last_flush = monotonic()
             now = monotonic()
@@ -840,6 +865,8 @@ class _McapFile:
                 self._write_status()
                 last_status = now
             if self.chunk_bytes and now - last_flush >= cfg.flush_interval_s:
+                if gap is not None:
+                    gap()
                 self._close_chunk()
                 last_flush = now
             if not queue:
@@ -850,6 +877,24 @@ class _McapFile:
                 # Give the GIL away: a control loop waking now would otherwise wait up to
                 # sys.getswitchinterval() (5 ms by default) for this thread to let go.
                 sleep(yield_s)
+
+    def _gap_wait(self) -> None:
+        """Sleep until the loop is between two cycles (see Recorder.align_to_loop)."""
+        phase = self.rec._phase
+        assert phase is not None
+        t0 = phase[0]()
+        if not t0:
+            return
+        period = phase[1]
+        after = int(self.rec.config.loop_gap_after_s * 1e9)
+        before = int(self.rec.config.loop_gap_before_s * 1e9)
+        if after + before >= period:
+            return
+        x = (time.monotonic_ns() - t0) % period
+        if x < after:
+            time.sleep((after - x) * 1e-9)
+        elif x > period - before:
+            time.sleep((period - x + after) * 1e-9)
 
     def close(self) -> None:
         rec = self.rec

@@ -427,3 +427,40 @@ def test_every_compression_round_trips(tmp_path: Path, compression: str) -> None
         rec.push(cid, T0 + i, (float(i),))
     rec.stop()
     assert list(logread.load_topic(path, "/x")["a"]) == [float(i) for i in range(300)]
+
+
+def test_writer_aligned_to_the_loop_works_only_between_cycles(tmp_path: Path) -> None:
+    """With align_to_loop the writer encodes and writes only in the gap between two
+    control cycles (loop_gap_after_s after a deadline until loop_gap_before_s before the
+    next), and still writes everything."""
+    import rig.recorder as recorder_module
+
+    cfg = RecorderConfig(chunk_size=4096, loop_gap_after_s=3e-4, loop_gap_before_s=3e-4)
+    rec = Recorder(cfg)
+    cid = rec.register_channel("/x", "rig.X", [Field("v")])
+    period = 1_000_000
+    t0 = time.monotonic_ns()
+    rec.align_to_loop(lambda: t0, period)
+    stamps: list[int] = []
+    original = recorder_module._McapFile._gap_wait
+
+    def spy(self: object) -> None:
+        original(self)  # type: ignore[arg-type]
+        stamps.append(time.monotonic_ns())
+
+    recorder_module._McapFile._gap_wait = spy  # type: ignore[method-assign]
+    try:
+        rec.start(tmp_path / "a.mcap")
+        for i in range(600):
+            assert rec.push(cid, T0 + i, (float(i),))
+            if i % 20 == 0:
+                time.sleep(0.003)
+        status = rec.stop()
+    finally:
+        recorder_module._McapFile._gap_wait = original  # type: ignore[method-assign]
+    assert status.state == "stopped" and status.written == 600
+    assert len(stamps) >= 600
+    phases = [(s - t0) % period for s in stamps]
+    inside = sum(1 for x in phases if 300_000 <= x <= 700_000)
+    # time.sleep wakes late by up to the timer slack and scheduling delay: allow a few
+    assert inside >= 0.9 * len(phases), sorted(phases)[:5]

@@ -28,6 +28,7 @@ import array
 import gc
 import json
 import multiprocessing
+import random
 import socket
 import sys
 import tempfile
@@ -107,15 +108,22 @@ def bench_control_step(n: int) -> dict[str, float]:
 
 
 class _Plant:
-    """Fake plant: laser frames every period from its own thread (or stepped inline)."""
+    """Fake plant: laser frames every period from its own thread (or stepped inline).
+
+    The lasers read with sensor noise (1 um, 10 urad rms), as real ones do: a noise-free
+    constant reading is a stuck sensor to the daemon's watchdog (docs/safety.md).
+    """
 
     def __init__(self, iface: PlantCanInterface) -> None:
         self.iface = iface
         self.stop = False
+        self.gauss = random.Random(3).gauss
 
     def outputs(self) -> PlantOutputs:
+        g = self.gauss
         return PlantOutputs(
-            laser=LaserMeasurement(1e-4, 0.0, -1e-4, 0.0), omega=(-21.7,) * 4,
+            laser=LaserMeasurement(1e-4 + g(0.0, 1e-6), g(0.0, 1e-5),
+                                   -1e-4 + g(0.0, 1e-6), g(0.0, 1e-5)), omega=(-21.7,) * 4,
             tau_act=(0.0,) * 4, conv_state=(2, 2, 2, 2), v_R=2.0, roller_state=2,
             plant_state=1, overruns=0, fault_injection_active=False)
 
@@ -124,13 +132,12 @@ class _Plant:
         self.iface.write(t, dt, self.outputs())
 
     def run(self, period: float) -> None:
-        out = self.outputs()
         t0 = time.monotonic()
         k = 0
         while not self.stop:
             t = k * period
             self.iface.read(t, period)
-            self.iface.write(t, period, out)
+            self.iface.write(t, period, self.outputs())
             k += 1
             wait = t0 + k * period - time.monotonic()
             if wait > 0:

@@ -120,8 +120,9 @@ def run_demo(out_dir: Path, scenario: DemoScenario, transport: str = "auto",
     if transport == "vcan" and not vcan_available():
         raise RigError("transport vcan: no SocketCAN interface vcan0 is up on this machine")
     out_dir.mkdir(parents=True, exist_ok=True)
-    bus_set = (["--set", "bus.interface=\"socketcan\"", "--set", "bus.channel=\"vcan0\""]
-               if transport == "vcan" else [])
+    bus_overrides = (['bus.interface="socketcan"', 'bus.channel="vcan0"']
+                     if transport == "vcan" else [])
+    bus_set = [a for o in bus_overrides for a in ("--set", o)]
     rec_dir = out_dir / "recordings"
     # The plant's loop on one core, the daemon's on the other (issue 5: "with the plant
     # simulator on the other core"), where the machine has two; both loop threads
@@ -138,7 +139,7 @@ def run_demo(out_dir: Path, scenario: DemoScenario, transport: str = "auto",
     daemon_cmd = [*RIG, "run", *bus_set, "--set", f"recorder.directory=\"{rec_dir}\"",
                   "--set", "recorder.default_tag=\"demo\"", *rt,
                   *(["--set", "loop.cpu_affinity=[1]"] if two else [])]
-    cfg = load_rig_config(None, [a for a in bus_set if a != "--set"])
+    cfg = load_rig_config(None, bus_overrides)
     progress = _Progress()
     plant_log = (out_dir / "plant.log").open("w")
     daemon_log = (out_dir / "daemon.log").open("w")

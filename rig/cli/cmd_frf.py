@@ -67,10 +67,9 @@ def run(args: argparse.Namespace) -> int:
         band = (full.f >= args.f0) & (full.f <= args.f1)
         e = Frf(f=full.f[band], H=full.H[band], coherence=full.coherence[band])
         estimates[m] = e
-        band = np.ones(e.f.size, dtype=bool)
         k1 = int(np.argmin(np.abs(e.f - 1.0)))
-        print(f"{m:>9}: v_R = {args.v_roller:g} m/s, {band.sum()} bins in "
-              f"{args.f0:g}..{args.f1:g} Hz, median coherence {np.median(e.coherence[band]):.3f}, "
+        print(f"{m:>9}: v_R = {args.v_roller:g} m/s, {e.f.size} bins in "
+              f"{args.f0:g}..{args.f1:g} Hz, median coherence {np.median(e.coherence):.3f}, "
               f"|H(1 Hz)| = {abs(e.H[k1]) * 1e3:.4g} mm/(N m)")
     first = next(iter(estimates.values()))
     A, B = state_space(p, args.v_roller)

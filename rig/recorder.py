@@ -48,8 +48,11 @@ import dataclasses
 import json
 import math
 import os
+import pickle
 import re
 import socket
+import subprocess
+import sys
 import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -62,6 +65,7 @@ from mcap.writer import CompressionType, IndexType, Writer
 
 from rig.config import CONFIG_DIR, bounded, from_table, load_toml
 from rig.errors import ConfigError, InitializationError, OperationError
+from rig.recorder_link import Link
 
 CAN_FRAME_SCHEMA: Final = "rig.CanFrame"
 """Schema name of CAN frame channels (see :meth:`Recorder.register_frame_channel`)."""
@@ -125,14 +129,26 @@ class RecorderConfig:
     writer_yield_s: float = bounded(ge=0.0, le=0.01, unit="s", default=5e-5)
     """Sleep between batches while the queue is not empty (0: no yield)."""
     message_index: bool = bounded(default=False)
-    loop_gap_after_s: float = bounded(ge=0.0, le=0.1, unit="s", default=3e-4)
-    """With :meth:`Recorder.align_to_loop`: the writer works only from this long after a
-    loop deadline (the cycle's read, update and write are done by then) ..."""
-    loop_gap_before_s: float = bounded(ge=0.0, le=0.1, unit="s", default=3e-4)
-    """... until this long before the next deadline (the loop wakes up to spin then)."""
     """Write MCAP message indexes (per-message offsets after each chunk). Off: a chunk
     close costs the writer less (and stalls a waiting control loop less); readers
     still find every message through the chunk indexes."""
+    loop_gap_after_s: float = bounded(ge=0.0, le=0.1, unit="s", default=3e-4)
+    """With :meth:`Recorder.align_to_loop`: the writer thread (or, with the writer
+    process, the shipper thread) works only from this long after a loop deadline (the
+    cycle's read, update and write are done by then) ..."""
+    loop_gap_before_s: float = bounded(ge=0.0, le=0.1, unit="s", default=3e-4)
+    """... until this long before the next deadline (the loop wakes up to spin then)."""
+    writer: str = bounded(choices=("process", "thread"), default="process")
+    """Where messages are encoded and written. ``process``: in a child process
+    (:mod:`rig.recorder_proc`); the recording process keeps only a shipper thread that
+    pickles batches of queued tuples onto a socket, so JSON encoding, compression and
+    file I/O never hold the recording process's GIL. ``thread``: in a writer thread of
+    the recording process itself."""
+    writer_nice: int = bounded(ge=0, le=19, default=10)
+    """Nice value the writer process adds to its own (it yields the CPU to the loop
+    and the plant simulator when they share a core)."""
+    ship_batch: int = bounded(ge=1, le=1_000_000, default=4096)
+    """Most messages the shipper thread pickles into one batch for the writer process."""
 
     def __post_init__(self) -> None:
         if not self.file_name.endswith(".mcap") or "/" in self.file_name:
@@ -356,7 +372,6 @@ class Recorder:
         self._dbc_text = dbc_text
         self._resolved_config = resolved_config
         self._specs: list[ChannelSpec | None] = [None]  # index = channel id (ids start at 1)
-        self._encoders: list[Callable[[int, tuple[Any, ...]], bytes] | None] = [None]
         self._topics: set[str] = set()
         self._queue: collections.deque[tuple[int, int, tuple[Any, ...]]] = collections.deque()
         self._phase: tuple[Callable[[], int], int] | None = None
@@ -368,13 +383,11 @@ class Recorder:
         self._state: RecorderState = "idle"
         self._path = ""
         self._error = ""
-        self._written = 0
-        self._durable = 0
         self._dropped = 0
-        self._invalid = 0
-        self._chunks = 0
-        self._bytes = 0
-        self._last_invalid = ""
+        self._counters = _Counters()
+        self._ship_invalid = 0
+        self._ship_last_invalid = ""
+        self._stop_timeout_s = 30.0
 
     # ------------------------------------------------------------------ set-up
     def _add_spec(
@@ -385,7 +398,6 @@ class Recorder:
         fields: tuple[str, ...],
         kind: Literal["record", "frame"],
         metadata: Mapping[str, str],
-        encoder: Callable[[int, tuple[Any, ...]], bytes],
     ) -> int:
         if self._thread is not None:
             raise InitializationError(f"channel {topic!r}: register channels before start()")
@@ -399,7 +411,6 @@ class Recorder:
         self._specs.append(
             ChannelSpec(cid, topic, schema_name, schema, fields, kind, dict(metadata))
         )
-        self._encoders.append(encoder)
         self._topics.add(topic)
         return cid
 
@@ -434,9 +445,7 @@ class Recorder:
         if len(set(names)) != len(names):
             raise InitializationError(f"channel {topic!r}: duplicate field names in {names}")
         schema = _record_schema(schema_name, specs, description)
-        return self._add_spec(
-            topic, schema_name, schema, names, "record", metadata or {}, _record_encoder(names)
-        )
+        return self._add_spec(topic, schema_name, schema, names, "record", metadata or {})
 
     def register_frame_channel(
         self, topic: str, *, bus: str = "can0", direction: Literal["rx", "tx"] = "rx"
@@ -457,7 +466,6 @@ class Recorder:
             FRAME_FIELDS,
             "frame",
             {"bus": bus, "direction": direction},
-            _encode_frame,
         )
 
     def register_transition_channel(self, topic: str = "/rig/state/transitions") -> int:
@@ -610,9 +618,10 @@ class Recorder:
             self._queue.clear()
             self._path = str(p)
             self._error = ""
-            self._written = self._durable = self._dropped = self._invalid = 0
-            self._chunks = self._bytes = 0
-            self._last_invalid = ""
+            self._dropped = 0
+            self._counters = _Counters()
+            self._ship_invalid = 0
+            self._ship_last_invalid = ""
             self._stop_requested = False
             self._state = "recording"
             self._accepting = True
@@ -622,11 +631,56 @@ class Recorder:
                 dbc_text=self._dbc_text,
                 resolved_config=self._resolved_config,
             )
-            self._thread = threading.Thread(
-                target=self._run, args=(stream, context), name="rig-recorder", daemon=True
-            )
+            if self.config.writer == "process":
+                stream.close()
+                proc, link = self._spawn_writer(context)
+                self._thread = threading.Thread(
+                    target=self._ship, args=(proc, link), name="rig-recorder-ship", daemon=True
+                )
+            else:
+                self._thread = threading.Thread(
+                    target=self._run, args=(stream, context), name="rig-recorder", daemon=True
+                )
             self._thread.start()
             return p
+
+    def _spawn_writer(self, context: _FileContext) -> tuple[subprocess.Popen[bytes], Link]:
+        """Start ``python -m rig.recorder_proc`` and send it the set-up."""
+        ours, theirs = socket.socketpair()
+        try:
+            setup = pickle.dumps(
+                ("setup", self.config, self.channels, context), protocol=pickle.HIGHEST_PROTOCOL
+            )
+        except Exception as exc:
+            ours.close()
+            theirs.close()
+            self._state = "failed"
+            self._error = f"recording set-up cannot be sent to the writer process: {exc}"
+            raise InitializationError(self._error) from exc
+        try:
+            proc = subprocess.Popen(
+                [sys.executable, "-m", "rig.recorder_proc", str(theirs.fileno())],
+                pass_fds=(theirs.fileno(),),
+                stdin=subprocess.DEVNULL,
+            )
+        except OSError as exc:
+            ours.close()
+            self._state = "failed"
+            self._error = f"cannot start the writer process ({sys.executable}): {exc}"
+            raise InitializationError(self._error) from exc
+        finally:
+            theirs.close()
+        link = Link(ours)
+        try:
+            link.send_bytes(setup)
+        except OSError as exc:
+            link.close()
+            proc.kill()
+            proc.wait()
+            self._state = "failed"
+            self._error = f"the writer process did not take its set-up: {exc}"
+            raise InitializationError(self._error) from exc
+        return proc, link
 
     def stop(self, timeout_s: float = 30.0) -> RecorderStatus:
         """Stop accepting, write what is queued, finish the file; returns the status.
@@ -636,6 +690,7 @@ class Recorder:
         """
         with self._lock:
             self._accepting = False
+            self._stop_timeout_s = timeout_s
             self._stop_requested = True
             thread = self._thread
             if thread is not None:
@@ -649,23 +704,24 @@ class Recorder:
 
     def status(self) -> RecorderStatus:
         """A snapshot of state and counters; callable from any thread."""
+        c = self._counters
         return RecorderStatus(
             state=self._state,
             path=self._path,
             error=self._error,
-            written=self._written,
-            durable=self._durable,
+            written=c.written,
+            durable=c.durable,
             dropped=self._dropped,
-            invalid=self._invalid,
+            invalid=c.invalid + self._ship_invalid,
             queue_depth=len(self._queue),
-            chunks=self._chunks,
-            bytes_written=self._bytes,
+            chunks=c.chunks,
+            bytes_written=c.bytes,
         )
 
     @property
     def last_invalid(self) -> str:
         """Why the most recent invalid message was refused ("" when none was)."""
-        return self._last_invalid
+        return self._counters.last_invalid or self._ship_last_invalid
 
     @property
     def recording(self) -> bool:
@@ -674,17 +730,167 @@ class Recorder:
 
     # ------------------------------------------------------------------ writer thread
     def _run(self, stream: IO[bytes], context: _FileContext) -> None:
-        file = _McapFile(self, stream, context)
+        gap = self._gap_wait if self._phase is not None else None
+        file = _McapFile(self.config, self.channels, stream, context, self._counters, gap)
         try:
             file.open()
-            file.loop()
-            file.close()
+            self._drain(file)
+            file.close(self._dropped)
             self._state = "stopped"
         except Exception as exc:  # any failure stops the recording, never raises out
             self._accepting = False
             self._error = f"write error on {context.path}: {type(exc).__name__}: {exc}"
             self._state = "failed"
             file.abandon()
+
+    def _drain(self, file: _McapFile) -> None:
+        """The writer thread's loop: encode and write queued messages until stopped."""
+        cfg = self.config
+        queue = self._queue
+        popleft = queue.popleft
+        write = file.write
+        batch_max = cfg.writer_batch
+        yield_s = cfg.writer_yield_s
+        sleep = time.sleep
+        gap = file.gap
+        while True:
+            batch = 0
+            while queue and batch < batch_max:
+                if gap is not None:
+                    gap()
+                cid, t_ns, values = popleft()
+                batch += 1
+                write(cid, t_ns, values)
+            file.tick(self._dropped, len(queue))
+            if not queue:
+                if self._stop_requested:
+                    return
+                sleep(cfg.poll_interval_s)
+            elif yield_s:
+                # Give the GIL away: a control loop waking now would otherwise wait up to
+                # sys.getswitchinterval() (5 ms by default) for this thread to let go.
+                sleep(yield_s)
+
+    # ------------------------------------------------------------------ shipper thread
+    def _ship(self, proc: subprocess.Popen[bytes], link: Link) -> None:
+        """The shipper thread (writer process mode): batches of queued tuples go to the
+        writer process, its counter reports come back into :meth:`status`."""
+        queue = self._queue
+        popleft = queue.popleft
+        batch_max = self.config.ship_batch
+        poll_s = self.config.poll_interval_s
+        gap = self._gap_wait if self._phase is not None else None
+        sleep = time.sleep
+        try:
+            while True:
+                if queue:
+                    if gap is not None:
+                        gap()
+                    items = [popleft() for _ in range(min(len(queue), batch_max))]
+                    link.send_bytes(self._pickle_batch(items))
+                for msg in link.poll():
+                    self._take_report(msg)
+                if self._state == "failed":
+                    return
+                if not queue:
+                    if self._stop_requested:
+                        link.send(("stop", self._dropped))
+                        self._await_end(link)
+                        return
+                    sleep(poll_s)
+        except (OSError, EOFError) as exc:
+            self._writer_lost(proc, link, exc)
+        finally:
+            link.close()
+            try:
+                proc.wait(self._stop_timeout_s)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+
+    def _pickle_batch(self, items: list[tuple[int, int, tuple[Any, ...]]]) -> bytes:
+        """One batch message; a tuple that cannot be pickled is counted invalid."""
+        dumps = pickle.dumps
+        try:
+            return dumps(("batch", self._dropped, len(self._queue), items), protocol=5)
+        except Exception:
+            good = []
+            for item in items:
+                try:
+                    dumps(item, protocol=5)
+                except Exception as exc:  # a bad message is counted, not fatal
+                    self._ship_invalid += 1
+                    self._ship_last_invalid = (
+                        f"channel {item[0]!r}: cannot be sent to the writer process: "
+                        f"{type(exc).__name__}: {exc}"
+                    )
+                    continue
+                good.append(item)
+            return dumps(("batch", self._dropped, len(self._queue), good), protocol=5)
+
+    def _take_report(self, msg: Any) -> str:
+        """Copy a writer process report into the counters; returns its state."""
+        _, state, error, written, durable, invalid, chunks, nbytes, last_invalid = msg
+        c = _Counters()
+        c.written, c.durable, c.invalid = written, durable, invalid
+        c.chunks, c.bytes, c.last_invalid = chunks, nbytes, last_invalid
+        self._counters = c  # one assignment: status() sees a consistent snapshot
+        if state == "failed":
+            self._accepting = False
+            self._error = error
+            self._state = "failed"
+        return str(state)
+
+    def _await_end(self, link: Link) -> None:
+        """After ``stop``: wait for the writer's last report (bounded by stop's timeout)."""
+        deadline = time.monotonic() + self._stop_timeout_s
+        while True:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise EOFError(f"no final report within {self._stop_timeout_s} s")
+            msg = link.recv(left)
+            if msg is not None and self._take_report(msg) in ("stopped", "failed"):
+                if self._state != "failed":
+                    self._state = "stopped"
+                return
+
+    def _writer_lost(self, proc: subprocess.Popen[bytes], link: Link, exc: BaseException) -> None:
+        """The socket broke: take the writer's last reports (a failed one says why),
+        else report the writer process as lost."""
+        self._accepting = False
+        with contextlib.suppress(OSError, EOFError):
+            while (msg := link.recv(0.5)) is not None:
+                self._take_report(msg)
+        if self._state == "failed":
+            return
+        try:
+            code: int | None = proc.wait(1.0)
+        except subprocess.TimeoutExpired:
+            code = None
+        self._error = (
+            f"writer process for {self._path} lost (exit status {code}): "
+            f"{type(exc).__name__}: {exc}"
+        )
+        self._state = "failed"
+
+    def _gap_wait(self) -> None:
+        """Sleep until the loop is between two cycles (see :meth:`align_to_loop`)."""
+        phase = self._phase
+        if phase is None:
+            return
+        t0 = phase[0]()
+        if not t0:
+            return
+        period = phase[1]
+        after = int(self.config.loop_gap_after_s * 1e9)
+        before = int(self.config.loop_gap_before_s * 1e9)
+        if after + before >= period:
+            return
+        x = (time.monotonic_ns() - t0) % period
+        if x < after:
+            time.sleep((after - x) * 1e-9)
+        elif x > period - before:
+            time.sleep((period - x + after) * 1e-9)
 
 
 @dataclass(frozen=True)
@@ -695,34 +901,68 @@ class _FileContext:
     resolved_config: Mapping[str, Any] | None
 
 
-class _McapFile:
-    """The writer thread's side of one recording (not thread-safe, one thread only)."""
+class _Counters:
+    """The writer's counters; written by one thread only (the writer thread, the writer
+    process, or the shipper thread copying the writer process's reports)."""
 
-    def __init__(self, rec: Recorder, stream: IO[bytes], context: _FileContext) -> None:
-        self.rec = rec
+    __slots__ = ("bytes", "chunks", "durable", "invalid", "last_invalid", "written")
+
+    def __init__(self) -> None:
+        self.written = 0
+        self.durable = 0
+        self.invalid = 0
+        self.chunks = 0
+        self.bytes = 0
+        self.last_invalid = ""
+
+
+def _encoder_for(spec: ChannelSpec) -> Callable[[int, tuple[Any, ...]], bytes]:
+    return _encode_frame if spec.kind == "frame" else _record_encoder(spec.fields)
+
+
+class _McapFile:
+    """One recording being written (not thread-safe: the writer thread or the writer
+    process only). ``gap``, when given, is called before every message and every chunk
+    close (the writer thread's alignment to the control loop)."""
+
+    def __init__(
+        self,
+        config: RecorderConfig,
+        specs: Sequence[ChannelSpec],
+        stream: IO[bytes],
+        context: _FileContext,
+        counters: _Counters,
+        gap: Callable[[], None] | None = None,
+    ) -> None:
+        self.config = config
+        self.specs = tuple(specs)
         self.stream = stream
         self.context = context
-        cfg = rec.config
+        self.c = counters
+        self.gap = gap
         self.writer = Writer(
             stream,
             chunk_size=2**62,  # chunks are closed by _close_chunk, never by the library
-            compression=_COMPRESSION[cfg.compression],
+            compression=_COMPRESSION[config.compression],
             index_types=IndexType.ALL
-            if cfg.message_index
+            if config.message_index
             else IndexType.CHUNK | IndexType.ATTACHMENT | IndexType.METADATA,
         )
         self.mcap_ids: list[int] = [0]
-        self.encoders = list(rec._encoders)
+        self.encoders: list[Callable[[int, tuple[Any, ...]], bytes] | None] = [None]
+        for spec in self.specs:
+            self.encoders.append(_encoder_for(spec))
         self.status_id = 0
         self.chunk_bytes = 0
         self.chunk_messages = 0
         self.last_t_ns: int | None = None
+        self.last_flush = self.last_status = time.monotonic()
 
     def open(self) -> None:
-        rec, ctx, w = self.rec, self.context, self.writer
+        ctx, w = self.context, self.writer
         w.start(profile="", library="rig.recorder")
         schema_ids: dict[tuple[str, str], int] = {}
-        for spec in rec.channels:
+        for spec in self.specs:
             data = json.dumps(spec.schema, sort_keys=False)
             key = (spec.schema_name, data)
             if key not in schema_ids:
@@ -762,7 +1002,7 @@ class _McapFile:
                 "host": socket.gethostname(),
                 "tag": ctx.tag,
                 "file": ctx.path.name,
-                "recorder_config": json.dumps(dataclasses.asdict(rec.config)),
+                "recorder_config": json.dumps(dataclasses.asdict(self.config)),
             },
         )
         if ctx.resolved_config is not None:
@@ -785,138 +1025,106 @@ class _McapFile:
                 data=ctx.dbc_text.encode(),
             )
         self.stream.flush()
-        self.rec._bytes = self.stream.tell()
+        self.c.bytes = self.stream.tell()
+
+    def write(self, cid: int, t_ns: int, values: tuple[Any, ...]) -> None:
+        """Encode and add one message; a bad one is counted in ``invalid``, not raised.
+        Closes the chunk when it has reached ``chunk_size``. Write errors raise."""
+        c = self.c
+        try:
+            if not (0 < cid < len(self.mcap_ids)):
+                raise ValueError(f"unknown channel id {cid!r}")
+            if type(t_ns) is not int or not (0 <= t_ns < 1 << 64):
+                raise ValueError(f"time stamp {t_ns!r} is not an integer in [0, 2**64) ns")
+            encoder = self.encoders[cid]
+            assert encoder is not None
+            data = encoder(t_ns, values)
+        except Exception as exc:  # a bad message is counted, not fatal
+            c.invalid += 1
+            c.last_invalid = f"channel {cid!r}: {type(exc).__name__}: {exc}"
+            return
+        self.writer.add_message(self.mcap_ids[cid], t_ns, data, t_ns)
+        c.written += 1
+        self.chunk_messages += 1
+        self.last_t_ns = t_ns
+        self.chunk_bytes += _MESSAGE_RECORD_OVERHEAD + len(data)
+        if self.chunk_bytes >= self.config.chunk_size:
+            if self.gap is not None:
+                self.gap()
+            self._close_chunk()
+
+    def tick(self, dropped: int, queue_depth: int) -> None:
+        """Write the status message and close a chunk that waited ``flush_interval_s``,
+        when due."""
+        now = time.monotonic()
+        cfg = self.config
+        if now - self.last_status >= cfg.status_interval_s:
+            self._write_status(dropped, queue_depth)
+            self.last_status = now
+        if self.chunk_bytes and now - self.last_flush >= cfg.flush_interval_s:
+            if self.gap is not None:
+                self.gap()
+            self._close_chunk()
+
+    def next_tick_s(self) -> float:
+        """Seconds until :meth:`tick` has something to do (at most the status period)."""
+        cfg = self.config
+        now = time.monotonic()
+        due = self.last_status + cfg.status_interval_s
+        if self.chunk_bytes:
+            due = min(due, self.last_flush + cfg.flush_interval_s)
+        return max(0.0, due - now)
 
     def _close_chunk(self) -> None:
         """Close the open chunk and hand it to the OS (and to disk when fsync is on)."""
         self.writer.flush()  # type: ignore[no-untyped-call]
-        if self.rec.config.fsync:
+        if self.config.fsync:
             os.fsync(self.stream.fileno())
-        rec = self.rec
-        rec._chunks += 1
-        rec._durable += self.chunk_messages
-        rec._bytes = self.stream.tell()
+        c = self.c
+        c.chunks += 1
+        c.durable += self.chunk_messages
+        c.bytes = self.stream.tell()
         self.chunk_bytes = 0
         self.chunk_messages = 0
+        self.last_flush = time.monotonic()
 
-    def _write_status(self) -> None:
+    def _write_status(self, dropped: int, queue_depth: int) -> None:
         if self.last_t_ns is None:
             return
-        rec = self.rec
+        c = self.c
         data = _ENCODER.encode(
             {
-                "written": rec._written,
-                "dropped": rec._dropped,
-                "invalid": rec._invalid,
-                "queue_depth": len(rec._queue),
+                "written": c.written,
+                "dropped": dropped,
+                "invalid": c.invalid,
+                "queue_depth": queue_depth,
             }
         ).encode()
         self.writer.add_message(self.status_id, self.last_t_ns, data, self.last_t_ns)
         self.chunk_bytes += _MESSAGE_RECORD_OVERHEAD + len(data)
 
-    def loop(self) -> None:
-        rec = self.rec
-        cfg = rec.config
-        queue = rec._queue
-        popleft = queue.popleft
-        add = self.writer.add_message
-        encoders = self.encoders
-        mcap_ids = self.mcap_ids
-        n_channels = len(mcap_ids)
-        chunk_size = cfg.chunk_size
-        monotonic = time.monotonic
-        batch_max = cfg.writer_batch
-        yield_s = cfg.writer_yield_s
-        sleep = time.sleep
-        last_flush = last_status = monotonic()
-        phase = rec._phase
-        gap = self._gap_wait if phase is not None else None
-        while True:
-            batch = 0
-            while queue and batch < batch_max:
-                if gap is not None:
-                    gap()
-                cid, t_ns, values = popleft()
-                batch += 1
-                try:
-                    if not (0 < cid < n_channels):
-                        raise ValueError(f"unknown channel id {cid!r}")
-                    if type(t_ns) is not int or not (0 <= t_ns < 1 << 64):
-                        raise ValueError(f"time stamp {t_ns!r} is not an integer in [0, 2**64) ns")
-                    encoder = encoders[cid]
-                    assert encoder is not None
-                    data = encoder(t_ns, values)
-                except Exception as exc:  # a bad message is counted, not fatal
-                    rec._invalid += 1
-                    rec._last_invalid = f"channel {cid!r}: {type(exc).__name__}: {exc}"
-                    continue
-                add(mcap_ids[cid], t_ns, data, t_ns)
-                rec._written += 1
-                self.chunk_messages += 1
-                self.last_t_ns = t_ns
-                self.chunk_bytes += _MESSAGE_RECORD_OVERHEAD + len(data)
-                if self.chunk_bytes >= chunk_size:
-                    if gap is not None:
-                        gap()
-                    self._close_chunk()
-                    last_flush = monotonic()
-            now = monotonic()
-            if now - last_status >= cfg.status_interval_s:
-                self._write_status()
-                last_status = now
-            if self.chunk_bytes and now - last_flush >= cfg.flush_interval_s:
-                if gap is not None:
-                    gap()
-                self._close_chunk()
-                last_flush = now
-            if not queue:
-                if rec._stop_requested:
-                    return
-                sleep(cfg.poll_interval_s)
-            elif yield_s:
-                # Give the GIL away: a control loop waking now would otherwise wait up to
-                # sys.getswitchinterval() (5 ms by default) for this thread to let go.
-                sleep(yield_s)
-
-    def _gap_wait(self) -> None:
-        """Sleep until the loop is between two cycles (see Recorder.align_to_loop)."""
-        phase = self.rec._phase
-        assert phase is not None
-        t0 = phase[0]()
-        if not t0:
-            return
-        period = phase[1]
-        after = int(self.rec.config.loop_gap_after_s * 1e9)
-        before = int(self.rec.config.loop_gap_before_s * 1e9)
-        if after + before >= period:
-            return
-        x = (time.monotonic_ns() - t0) % period
-        if x < after:
-            time.sleep((after - x) * 1e-9)
-        elif x > period - before:
-            time.sleep((period - x + after) * 1e-9)
-
-    def close(self) -> None:
-        rec = self.rec
-        self._write_status()
+    def close(self, dropped: int) -> None:
+        """Write the last status, the summary and the footer; close the file."""
+        c = self.c
+        self._write_status(dropped, 0)
         self.writer.add_metadata(
             SUMMARY_METADATA,
             {
-                "written": str(rec._written),
-                "dropped": str(rec._dropped),
-                "invalid": str(rec._invalid),
-                "last_invalid": rec._last_invalid,
+                "written": str(c.written),
+                "dropped": str(dropped),
+                "invalid": str(c.invalid),
+                "last_invalid": c.last_invalid,
                 "stopped_wall_ns": str(time.time_ns()),
             },
         )
         if self.chunk_bytes:
-            rec._chunks += 1
+            c.chunks += 1
         self.writer.finish()  # type: ignore[no-untyped-call]
-        rec._durable = rec._written
+        c.durable = c.written
         self.stream.flush()
-        if rec.config.fsync:
+        if self.config.fsync:
             os.fsync(self.stream.fileno())
-        rec._bytes = self.stream.tell()
+        c.bytes = self.stream.tell()
         self.stream.close()
 
     def abandon(self) -> None:

@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import math
 import random
+import time
 import uuid
 from collections.abc import Iterator
 from pathlib import Path
@@ -340,6 +341,9 @@ def test_a_recorder_failure_does_not_stop_the_cycle(rig: Rig) -> None:
     rig.daemon.recorder.start(path="/dev/full")
     rig.request(Request.ENABLE)
     rig.step(2000)  # enough messages to fill and flush a chunk onto the full "disk"
+    deadline = time.monotonic() + 10.0  # the writer process reports its failure
+    while rig.daemon.recorder.status().state != "failed" and time.monotonic() < deadline:
+        time.sleep(0.01)
     st = rig.daemon.recorder.status()
     assert st.state == "failed" and "No space left" in st.error
     before = rig.daemon.cycle.cycles

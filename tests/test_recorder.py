@@ -35,6 +35,12 @@ from rig.recorder import (
 T0 = 1_700_000_000_000_000_000  # a wall-clock-like log time [ns]
 
 
+@pytest.fixture(params=["process", "thread"])
+def writer(request: pytest.FixtureRequest) -> str:
+    """Every behaviour holds with the writer process (the default) and the writer thread."""
+    return str(request.param)
+
+
 def _wait(pred: object, timeout_s: float = 5.0) -> None:
     deadline = time.monotonic() + timeout_s
     while not pred():  # type: ignore[operator]
@@ -43,8 +49,8 @@ def _wait(pred: object, timeout_s: float = 5.0) -> None:
         time.sleep(0.005)
 
 
-def test_record_channel_round_trip(tmp_path: Path) -> None:
-    rec = Recorder(RecorderConfig(chunk_size=2048))
+def test_record_channel_round_trip(tmp_path: Path, writer: str) -> None:
+    rec = Recorder(RecorderConfig(writer=writer, chunk_size=2048))
     cid = rec.register_channel(
         "/control/laser",
         "rig.Laser",
@@ -102,8 +108,8 @@ def test_record_channel_round_trip(tmp_path: Path) -> None:
     assert arrays["y_f"][3] == pytest.approx(3e-4 - 0.01)
 
 
-def test_non_finite_numbers_become_null_and_nan(tmp_path: Path) -> None:
-    rec = Recorder()
+def test_non_finite_numbers_become_null_and_nan(tmp_path: Path, writer: str) -> None:
+    rec = Recorder(RecorderConfig(writer=writer))
     cid = rec.register_channel("/x", "t.X", ["a", "b"])
     path = tmp_path / "n.mcap"
     rec.start(path)
@@ -116,8 +122,8 @@ def test_non_finite_numbers_become_null_and_nan(tmp_path: Path) -> None:
     assert math.isnan(arr["a"][0]) and math.isnan(arr["b"][1]) and arr["b"][0] == 1.0
 
 
-def test_frame_channel_round_trip(tmp_path: Path) -> None:
-    rec = Recorder()
+def test_frame_channel_round_trip(tmp_path: Path, writer: str) -> None:
+    rec = Recorder(RecorderConfig(writer=writer))
     rx = rec.register_frame_channel("/can/rx", bus="vcan0", direction="rx")
     tx = rec.register_frame_channel("/can/tx", bus="vcan0", direction="tx")
     path = tmp_path / "f.mcap"
@@ -151,10 +157,10 @@ def test_frame_channel_round_trip(tmp_path: Path) -> None:
     assert info.channels[0].message_encoding == "json"
 
 
-def test_dbc_and_config_travel_inside_the_file(tmp_path: Path) -> None:
+def test_dbc_and_config_travel_inside_the_file(tmp_path: Path, writer: str) -> None:
     dbc = 'VERSION ""\n\nBO_ 256 Laser: 8 Sensor\n'
     config = {"controller": {"kp": 1.5, "modes": ["a", "b"]}, "rate_hz": 1000}
-    rec = Recorder(dbc_text=dbc, resolved_config=config)
+    rec = Recorder(RecorderConfig(writer=writer), dbc_text=dbc, resolved_config=config)
     cid = rec.register_channel("/x", "t.X", ["a"])
     path = tmp_path / "a.mcap"
     rec.start(path, tag="bench")
@@ -168,9 +174,9 @@ def test_dbc_and_config_travel_inside_the_file(tmp_path: Path) -> None:
     assert info.complete and info.drops == 0
 
 
-def test_full_queue_counts_every_drop(tmp_path: Path) -> None:
+def test_full_queue_counts_every_drop(tmp_path: Path, writer: str) -> None:
     # A 16-slot queue and a burst of pushes the writer cannot keep up with.
-    rec = Recorder(RecorderConfig(queue_capacity=16, poll_interval_s=0.05))
+    rec = Recorder(RecorderConfig(writer=writer, queue_capacity=16, poll_interval_s=0.05))
     a = rec.register_channel("/a", "t.A", ["x", "y"])
     f = rec.register_frame_channel("/can/rx")
     path = tmp_path / "d.mcap"
@@ -195,8 +201,8 @@ def test_full_queue_counts_every_drop(tmp_path: Path) -> None:
     assert info.metadata[SUMMARY_METADATA]["dropped"] == str(status.dropped)
 
 
-def test_invalid_messages_are_counted_not_fatal(tmp_path: Path) -> None:
-    rec = Recorder()
+def test_invalid_messages_are_counted_not_fatal(tmp_path: Path, writer: str) -> None:
+    rec = Recorder(RecorderConfig(writer=writer))
     cid = rec.register_channel("/x", "t.X", ["a", "b"])
     path = tmp_path / "i.mcap"
     rec.start(path)
@@ -216,9 +222,9 @@ _CHILD = textwrap.dedent(
     """
     import sys, time
     from rig.recorder import Field, Recorder, RecorderConfig
-    path, mode, n = sys.argv[1], sys.argv[2], int(sys.argv[3])
+    path, mode, n, writer = sys.argv[1], sys.argv[2], int(sys.argv[3]), sys.argv[4]
     rec = Recorder(RecorderConfig(chunk_size=4096, flush_interval_s=60.0,
-                                  status_interval_s=60.0))
+                                  status_interval_s=60.0, writer=writer))
     cid = rec.register_channel("/seq", "test.Seq", [Field("i", "integer"), "x"])
     rec.start(path)
     if mode == "idle":
@@ -242,11 +248,16 @@ _CHILD = textwrap.dedent(
 )
 
 
-def _run_child_and_kill(path: Path, mode: str, n: int, min_durable: int) -> int:
+def _run_child_and_kill(
+    path: Path, mode: str, n: int, min_durable: int, writer: str, group: bool = True
+) -> int:
+    """Run a recording child, SIGKILL it (``group``: with its writer process) once it
+    reports ``min_durable`` messages durable; returns the last durable count it printed."""
     proc = subprocess.Popen(
-        [sys.executable, "-c", _CHILD, str(path), mode, str(n)],
+        [sys.executable, "-c", _CHILD, str(path), mode, str(n), writer],
         stdout=subprocess.PIPE,
         text=True,
+        start_new_session=True,
     )
     durable = -1
     try:
@@ -255,7 +266,10 @@ def _run_child_and_kill(path: Path, mode: str, n: int, min_durable: int) -> int:
             durable = int(line.split()[1])
             if durable >= min_durable:
                 break
-        proc.send_signal(signal.SIGKILL)
+        if group:
+            os.killpg(proc.pid, signal.SIGKILL)
+        else:
+            proc.send_signal(signal.SIGKILL)
     finally:
         proc.kill()
         proc.wait(10)
@@ -263,10 +277,12 @@ def _run_child_and_kill(path: Path, mode: str, n: int, min_durable: int) -> int:
     return durable
 
 
-def test_sigkill_loses_at_most_the_open_chunk(tmp_path: Path) -> None:
+def test_sigkill_loses_at_most_the_open_chunk(tmp_path: Path, writer: str) -> None:
+    """SIGKILL of the recording process and its writer (systemd's stop after its
+    timeout, the OOM killer of the whole group): the file reads up to its last chunk."""
     path = tmp_path / "killed.mcap"
     n = 3000
-    durable = _run_child_and_kill(path, "idle", n, 0)
+    durable = _run_child_and_kill(path, "idle", n, 0, writer)
     info = logread.read_info(path)
     assert not info.complete and info.truncated_reason
     arr = logread.load_topic(path, "/seq")
@@ -279,13 +295,25 @@ def test_sigkill_loses_at_most_the_open_chunk(tmp_path: Path) -> None:
     assert 0 <= n - got <= 4096 // (31 + 16) + 1
 
 
-def test_sigkill_while_pushing_leaves_a_readable_prefix(tmp_path: Path) -> None:
+def test_sigkill_while_pushing_leaves_a_readable_prefix(tmp_path: Path, writer: str) -> None:
     path = tmp_path / "busy.mcap"
-    durable = _run_child_and_kill(path, "busy", 0, 2000)
+    durable = _run_child_and_kill(path, "busy", 0, 2000, writer)
     arr = logread.load_topic(path, "/seq")
     got = len(arr["i"])
     assert got >= durable >= 2000
     assert list(arr["i"]) == list(range(got))  # no hole, no torn message
+
+
+def test_writer_process_finishes_the_file_of_a_killed_daemon(tmp_path: Path) -> None:
+    """SIGKILL of the recording process alone: its writer process sees the socket
+    close, writes everything it had received and the footer, and exits."""
+    path = tmp_path / "orphan.mcap"
+    n = 3000
+    _run_child_and_kill(path, "idle", n, 0, "process", group=False)
+    _wait(lambda: logread.read_info(path).complete, timeout_s=10.0)
+    info = logread.read_info(path)
+    assert info.metadata[SUMMARY_METADATA]["written"] == str(n)
+    assert list(logread.load_topic(path, "/seq")["i"]) == list(range(n))
 
 
 def _push_until_failed(rec: Recorder, cid: int, timeout_s: float = 5.0) -> int:
@@ -302,8 +330,8 @@ def _push_until_failed(rec: Recorder, cid: int, timeout_s: float = 5.0) -> int:
 
 
 @pytest.mark.skipif(not os.path.exists("/dev/full"), reason="needs /dev/full")
-def test_disk_full_at_start_fails_the_recording_not_the_caller() -> None:
-    rec = Recorder()
+def test_disk_full_at_start_fails_the_recording_not_the_caller(writer: str) -> None:
+    rec = Recorder(RecorderConfig(writer=writer))
     cid = rec.register_channel("/x", "t.X", ["a", "b"])
     rec.start("/dev/full")
     _push_until_failed(rec, cid)
@@ -318,7 +346,7 @@ def test_disk_full_at_start_fails_the_recording_not_the_caller() -> None:
     reason="needs /dev/full and /proc",
 )
 def test_disk_full_mid_recording(tmp_path: Path) -> None:
-    rec = Recorder(RecorderConfig(chunk_size=1024))
+    rec = Recorder(RecorderConfig(chunk_size=1024, writer="thread"))
     cid = rec.register_channel("/x", "t.X", ["a", "b"])
     path = tmp_path / "m.mcap"
     rec.start(path)
@@ -344,8 +372,33 @@ def test_disk_full_mid_recording(tmp_path: Path) -> None:
     assert len(logread.load_topic(path, "/x")["a"]) >= 100
 
 
-def test_start_stop_and_state_rules(tmp_path: Path) -> None:
-    rec = Recorder(RecorderConfig(directory=str(tmp_path / "rec")))
+def test_write_error_in_the_writer_process_mid_recording(tmp_path: Path) -> None:
+    """The writer process hits a write error after some chunks (here: the file-size
+    limit, EFBIG, standing in for a full disk): the recording fails with the error's
+    text, pushes are refused quietly, and what reached the file is readable."""
+    import resource
+
+    rec = Recorder(RecorderConfig(chunk_size=1024))
+    cid = rec.register_channel("/x", "t.X", ["a", "b"])
+    path = tmp_path / "m.mcap"
+    soft, hard = resource.getrlimit(resource.RLIMIT_FSIZE)
+    resource.setrlimit(resource.RLIMIT_FSIZE, (16_384, hard))  # inherited by the writer
+    try:
+        rec.start(path)
+    finally:
+        resource.setrlimit(resource.RLIMIT_FSIZE, (soft, hard))
+    n = _push_until_failed(rec, cid)
+    status = rec.stop()
+    assert status.state == "failed" and "File too large" in status.error
+    assert str(path) in status.error
+    assert 0 < status.durable < n
+    assert rec.push(cid, T0, (1.0, 2.0)) is False
+    got = logread.load_topic(path, "/x")["a"]
+    assert len(got) >= status.durable and list(got) == [float(i) for i in range(len(got))]
+
+
+def test_start_stop_and_state_rules(tmp_path: Path, writer: str) -> None:
+    rec = Recorder(RecorderConfig(writer=writer, directory=str(tmp_path / "rec")))
     assert rec.status().state == "idle"
     cid = rec.register_channel("/x", "t.X", ["a"])
     assert rec.push(cid, T0, (1.0,)) is False  # not recording: refused, not counted
@@ -366,8 +419,8 @@ def test_start_stop_and_state_rules(tmp_path: Path) -> None:
     assert rec.status().dropped == 0
 
 
-def test_start_refuses_an_uncreatable_path(tmp_path: Path) -> None:
-    rec = Recorder()
+def test_start_refuses_an_uncreatable_path(tmp_path: Path, writer: str) -> None:
+    rec = Recorder(RecorderConfig(writer=writer))
     rec.register_channel("/x", "t.X", ["a"])
     (tmp_path / "file").write_text("not a directory")
     with pytest.raises(InitializationError, match="cannot create"):
@@ -418,8 +471,8 @@ def test_config_file_and_bounds() -> None:
 
 
 @pytest.mark.parametrize("compression", ["zstd", "lz4", "none"])
-def test_every_compression_round_trips(tmp_path: Path, compression: str) -> None:
-    rec = Recorder(RecorderConfig(compression=compression, chunk_size=1024))
+def test_every_compression_round_trips(tmp_path: Path, compression: str, writer: str) -> None:
+    rec = Recorder(RecorderConfig(writer=writer, compression=compression, chunk_size=1024))
     cid = rec.register_channel("/x", "t.X", ["a"])
     path = tmp_path / f"{compression}.mcap"
     rec.start(path)
@@ -429,26 +482,27 @@ def test_every_compression_round_trips(tmp_path: Path, compression: str) -> None
     assert list(logread.load_topic(path, "/x")["a"]) == [float(i) for i in range(300)]
 
 
-def test_writer_aligned_to_the_loop_works_only_between_cycles(tmp_path: Path) -> None:
-    """With align_to_loop the writer encodes and writes only in the gap between two
-    control cycles (loop_gap_after_s after a deadline until loop_gap_before_s before the
-    next), and still writes everything."""
-    import rig.recorder as recorder_module
-
-    cfg = RecorderConfig(chunk_size=4096, loop_gap_after_s=3e-4, loop_gap_before_s=3e-4)
+def test_writer_aligned_to_the_loop_works_only_between_cycles(tmp_path: Path, writer: str) -> None:
+    """With align_to_loop the writer thread encodes and writes (the shipper thread
+    pickles and sends) only in the gap between two control cycles (loop_gap_after_s
+    after a deadline until loop_gap_before_s before the next), and still writes
+    everything."""
+    cfg = RecorderConfig(
+        chunk_size=4096, loop_gap_after_s=3e-4, loop_gap_before_s=3e-4, writer=writer
+    )
     rec = Recorder(cfg)
     cid = rec.register_channel("/x", "rig.X", [Field("v")])
     period = 1_000_000
     t0 = time.monotonic_ns()
     rec.align_to_loop(lambda: t0, period)
     stamps: list[int] = []
-    original = recorder_module._McapFile._gap_wait
+    original = Recorder._gap_wait
 
     def spy(self: object) -> None:
         original(self)  # type: ignore[arg-type]
         stamps.append(time.monotonic_ns())
 
-    recorder_module._McapFile._gap_wait = spy  # type: ignore[method-assign]
+    Recorder._gap_wait = spy  # type: ignore[method-assign]
     try:
         rec.start(tmp_path / "a.mcap")
         for i in range(600):
@@ -457,9 +511,11 @@ def test_writer_aligned_to_the_loop_works_only_between_cycles(tmp_path: Path) ->
                 time.sleep(0.003)
         status = rec.stop()
     finally:
-        recorder_module._McapFile._gap_wait = original  # type: ignore[method-assign]
+        Recorder._gap_wait = original  # type: ignore[method-assign]
     assert status.state == "stopped" and status.written == 600
-    assert len(stamps) >= 600
+    # the writer thread waits before every message; the shipper before every batch
+    # (the pushes come in 30 bursts of 20, 3 ms apart)
+    assert len(stamps) >= (600 if writer == "thread" else 20)
     phases = [(s - t0) % period for s in stamps]
     inside = sum(1 for x in phases if 300_000 <= x <= 700_000)
     # time.sleep wakes late by up to the timer slack and scheduling delay: allow a few

@@ -1,0 +1,138 @@
+"""The MCAP writer process: ``python -m rig.recorder_proc FD``.
+
+Started by :meth:`rig.recorder.Recorder.start` when ``[recorder] writer = "process"``
+(the default). ``FD`` is its end of a socket pair (:mod:`rig.recorder_link`). It
+receives the set-up, then batches of ``(channel_id, t_ns, values)`` tuples, and does
+all the work the recording process must not do on its own GIL: JSON encoding, MCAP
+records, chunk compression, file writes and fsync. It reports its counters back after
+every chunk and at least every ``status_interval_s``.
+
+It ends when it receives ``stop`` (it finishes the file and reports ``stopped``) or
+when the recording process goes away (end of file on the socket: it finishes the file
+with everything it has received, so a SIGKILL of the daemon alone loses only the
+messages still queued in the daemon). SIGINT and SIGTERM are ignored: a Ctrl-C in the
+terminal or systemd's stop reaches the whole process group, and the writer must
+outlive its daemon long enough to write the footer. A write error (a full disk) is
+reported as ``failed`` with its text and ends the process with status 1.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import socket
+import sys
+import time
+from typing import Any, Final
+
+from rig.recorder import RecorderConfig, _Counters, _FileContext, _McapFile
+from rig.recorder_link import Link
+
+_REPORT_S: Final = 0.02
+"""Longest time between two counter reports while messages arrive [s]."""
+
+
+def _report(link: Link, state: str, error: str, c: _Counters) -> None:
+    """Send the counters; a vanished recording process is not an error here."""
+    with contextlib.suppress(OSError):
+        link.send(
+            (
+                "status",
+                state,
+                error,
+                c.written,
+                c.durable,
+                c.invalid,
+                c.chunks,
+                c.bytes,
+                c.last_invalid,
+            )
+        )
+
+
+def _linger(link: Link, timeout_s: float = 5.0) -> None:
+    """Read and discard until the recording process closes its end (at most
+    ``timeout_s`` [s]): closing a Unix socket with unread data in it resets the
+    connection, and the peer would lose the report just sent."""
+    deadline = time.monotonic() + timeout_s
+    with contextlib.suppress(OSError, EOFError):
+        link.sock.shutdown(socket.SHUT_WR)
+        while time.monotonic() < deadline:
+            link.recv(0.1)
+            link.discard()
+
+
+def serve(link: Link) -> int:
+    """Run one recording from the set-up message to the end; returns the exit status."""
+    setup = link.recv(None)
+    if not (isinstance(setup, tuple) and len(setup) == 4 and setup[0] == "setup"):
+        sys.stderr.write(f"rig.recorder_proc: expected a set-up message, got {setup!r:.200}\n")
+        return 2
+    _, config, specs, context = setup
+    assert isinstance(config, RecorderConfig) and isinstance(context, _FileContext)
+    if config.writer_nice:
+        with contextlib.suppress(OSError):
+            os.nice(config.writer_nice)
+    counters = _Counters()
+    dropped = depth = 0
+    try:
+        stream = open(context.path, "wb")  # noqa: SIM115 - closed by _McapFile
+    except OSError as exc:
+        _report(link, "failed", f"cannot create {context.path}: {exc}", counters)
+        _linger(link)
+        return 1
+    file = _McapFile(config, specs, stream, context, counters)
+    try:
+        file.open()
+        _report(link, "recording", "", counters)
+        chunks = counters.chunks
+        reported = time.monotonic()
+        while True:
+            try:
+                msg: Any = link.recv(file.next_tick_s())
+            except EOFError:
+                break  # the recording process is gone: finish what we have
+            if msg is not None:
+                if msg[0] == "batch":
+                    _, dropped, depth, items = msg
+                    write = file.write
+                    for cid, t_ns, values in items:
+                        write(cid, t_ns, values)
+                elif msg[0] == "stop":
+                    dropped = msg[1]
+                    break
+            file.tick(dropped, depth)
+            now = time.monotonic()
+            if counters.chunks != chunks or msg is None or now - reported >= _REPORT_S:
+                chunks = counters.chunks
+                reported = now
+                _report(link, "recording", "", counters)
+        file.close(dropped)
+    except Exception as exc:  # any failure stops the recording and is reported
+        file.abandon()
+        error = f"write error on {context.path}: {type(exc).__name__}: {exc}"
+        _report(link, "failed", error, counters)
+        _linger(link)
+        return 1
+    _report(link, "stopped", "", counters)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point: ``python -m rig.recorder_proc FD``."""
+    args = sys.argv[1:] if argv is None else argv
+    if len(args) != 1 or not args[0].isdigit():
+        sys.stderr.write("usage: python -m rig.recorder_proc FD (started by rig.recorder)\n")
+        return 2
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    link = Link(socket.socket(fileno=int(args[0])))
+    try:
+        return serve(link)
+    finally:
+        link.close()
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -116,8 +116,11 @@ def _controller_child(table: dict[str, Any], seconds: float, ready: Any, stop: A
     ctrl.configure()
     try:
         ctrl.activate(0.0)
-        loop = Loop(_ControllerCycle(ctrl), LoopConfig(switch_interval_s=1e-4),
-                    max_cycles=int(seconds * 1000))
+        loop = Loop(
+            _ControllerCycle(ctrl),
+            LoopConfig(switch_interval_s=1e-4),
+            max_cycles=int(seconds * 1000),
+        )
         th = threading.Thread(target=loop.run)
         th.start()
         ready.set()
@@ -131,10 +134,19 @@ def _controller_child(table: dict[str, Any], seconds: float, ready: Any, stop: A
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--duration", type=float, default=20.0, help="seconds of loop time (20)")
-    ap.add_argument("--bus", choices=("virtual", "zenoh"), default="virtual",
-                    help="transport between the plant and the controller side (virtual)")
-    ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
-                    help="override config/plant-sim.toml (e.g. loop.sched_fifo_priority=80)")
+    ap.add_argument(
+        "--bus",
+        choices=("virtual", "zenoh"),
+        default="virtual",
+        help="transport between the plant and the controller side (virtual)",
+    )
+    ap.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="SECTION.KEY=VALUE",
+        help="override config/plant-sim.toml (e.g. loop.sched_fifo_priority=80)",
+    )
     ap.add_argument("--json", type=Path, default=None, help="also write the figures as JSON")
     args = ap.parse_args(argv)
 
@@ -142,12 +154,25 @@ def main(argv: list[str] | None = None) -> int:
     if args.bus == "virtual":
         ctrl_cfg = BusConfig(interface="virtual", channel=channel)
     else:
-        ctrl_cfg = from_table(BusConfig, {"interface": "zenoh", "channel": channel, "zenoh": {
-            "listen": [f"tcp/127.0.0.1:{_free_port()}"]}}, "bench [bus]")
+        ctrl_cfg = from_table(
+            BusConfig,
+            {
+                "interface": "zenoh",
+                "channel": channel,
+                "zenoh": {"listen": [f"tcp/127.0.0.1:{_free_port()}"]},
+            },
+            "bench [bus]",
+        )
     listen = json.dumps(list(ctrl_cfg.zenoh.listen))
-    setup = load_setup(overrides=[f'bus.interface="{args.bus}"', f'bus.channel="{channel}"',
-                                  f"bus.zenoh.listen={listen}",
-                                  "plant_sim.command.enabled=false", *args.set])
+    setup = load_setup(
+        overrides=[
+            f'bus.interface="{args.bus}"',
+            f'bus.channel="{channel}"',
+            f"bus.zenoh.listen={listen}",
+            "plant_sim.command.enabled=false",
+            *args.set,
+        ]
+    )
     sim = PlantSimulator(setup)
     n = int(args.duration * setup.loop.rate_hz) + 10
     child = None
@@ -161,10 +186,14 @@ def main(argv: list[str] | None = None) -> int:
     else:
         ctrl = None
         ready = ctx.Event()
-        table = {"interface": "zenoh", "channel": channel,
-                 "zenoh": {"listen": list(ctrl_cfg.zenoh.listen)}}
-        child = ctx.Process(target=_controller_child,
-                            args=(table, args.duration + 30.0, ready, stop))
+        table = {
+            "interface": "zenoh",
+            "channel": channel,
+            "zenoh": {"listen": list(ctrl_cfg.zenoh.listen)},
+        }
+        child = ctx.Process(
+            target=_controller_child, args=(table, args.duration + 30.0, ready, stop)
+        )
         child.start()
         if not ready.wait(60.0):
             child.kill()
@@ -216,16 +245,26 @@ def main(argv: list[str] | None = None) -> int:
         "torque_frames": sim.iface.torque_frames,
         "rt": [str(x) for x in res.rt_results],
     }
-    print(f"plant simulator, {args.bus} bus, {setup.loop.rate_hz:g} Hz, {k} cycles "
-          f"({args.duration:g} s)")
-    print(f"  cost per cycle [us]   median {figures['cost_median_us']:7.1f}   "
-          f"p99 {figures['cost_p99_us']:7.1f}   max {figures['cost_max_us']:8.1f}")
-    print(f"  phase medians [us]    read {figures['read_median_us']:.1f}   update "
-          f"{figures['update_median_us']:.1f}   write {figures['write_median_us']:.1f}")
-    print(f"  overruns {res.overruns}, skipped deadlines {res.skipped} "
-          f"(plant counted {sim.lost_periods} lost periods)")
-    print(f"  lateness [us]         p50 {figures['lateness_p50_us']:.0f}   p99 "
-          f"{figures['lateness_p99_us']:.0f}   max {figures['lateness_max_us']:.0f}")
+    print(
+        f"plant simulator, {args.bus} bus, {setup.loop.rate_hz:g} Hz, {k} cycles "
+        f"({args.duration:g} s)"
+    )
+    print(
+        f"  cost per cycle [us]   median {figures['cost_median_us']:7.1f}   "
+        f"p99 {figures['cost_p99_us']:7.1f}   max {figures['cost_max_us']:8.1f}"
+    )
+    print(
+        f"  phase medians [us]    read {figures['read_median_us']:.1f}   update "
+        f"{figures['update_median_us']:.1f}   write {figures['write_median_us']:.1f}"
+    )
+    print(
+        f"  overruns {res.overruns}, skipped deadlines {res.skipped} "
+        f"(plant counted {sim.lost_periods} lost periods)"
+    )
+    print(
+        f"  lateness [us]         p50 {figures['lateness_p50_us']:.0f}   p99 "
+        f"{figures['lateness_p99_us']:.0f}   max {figures['lateness_max_us']:.0f}"
+    )
     print(f"  torque frames received {sim.iface.torque_frames}")
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)

@@ -57,8 +57,9 @@ def vcan_available() -> bool:
 
 def _spawn(args: list[str], log: IO[str]) -> subprocess.Popen[str]:
     # own process group: a Ctrl-C in the terminal goes to the demo, which stops both
-    return subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT, text=True,
-                            start_new_session=True)
+    return subprocess.Popen(
+        args, stdout=log, stderr=subprocess.STDOUT, text=True, start_new_session=True
+    )
 
 
 def _stop(proc: subprocess.Popen[str], name: str, say: Callable[[str], None]) -> int:
@@ -89,7 +90,8 @@ class _Progress:
         with self._lock:
             self.transitions.append(
                 f"{doc.get('from_state', '?')} -> {doc.get('to_state', '?')}: "
-                f"{doc.get('reason', '')}")
+                f"{doc.get('reason', '')}"
+            )
 
     def snapshot(self) -> dict[str, Any]:
         with self._lock:
@@ -101,14 +103,20 @@ def _line(doc: dict[str, Any], phase: str) -> str:
         v = doc.get(k)
         return "   --   " if v is None else f"{v * 1e3:+7.3f}"
 
-    return (f"[{phase:<12}] {doc.get('state', '?'):<9} y_ref {mm('y_ref_f')} mm  "
-            f"y_f {mm('y_f')} mm  y_r {mm('y_r')} mm  "
-            f"tau_f {doc.get('tau_f', 0.0):+6.2f}  tau_r {doc.get('tau_r', 0.0):+6.2f} N m  "
-            f"limit {doc.get('torque_limit_Nm', 0.0):4.1f}")
+    return (
+        f"[{phase:<12}] {doc.get('state', '?'):<9} y_ref {mm('y_ref_f')} mm  "
+        f"y_f {mm('y_f')} mm  y_r {mm('y_r')} mm  "
+        f"tau_f {doc.get('tau_f', 0.0):+6.2f}  tau_r {doc.get('tau_r', 0.0):+6.2f} N m  "
+        f"limit {doc.get('torque_limit_Nm', 0.0):4.1f}"
+    )
 
 
-def run_demo(out_dir: Path, scenario: DemoScenario, transport: str = "auto",
-             say: Callable[[str], None] = print) -> DemoResult:
+def run_demo(
+    out_dir: Path,
+    scenario: DemoScenario,
+    transport: str = "auto",
+    say: Callable[[str], None] = print,
+) -> DemoResult:
     """Run the main job; returns what it produced. Raises RigError on failure."""
     from rig.daemon import load_rig_config
     from rig.operator import OperatorClient
@@ -120,8 +128,9 @@ def run_demo(out_dir: Path, scenario: DemoScenario, transport: str = "auto",
     if transport == "vcan" and not vcan_available():
         raise RigError("transport vcan: no SocketCAN interface vcan0 is up on this machine")
     out_dir.mkdir(parents=True, exist_ok=True)
-    bus_overrides = (['bus.interface="socketcan"', 'bus.channel="vcan0"']
-                     if transport == "vcan" else [])
+    bus_overrides = (
+        ['bus.interface="socketcan"', 'bus.channel="vcan0"'] if transport == "vcan" else []
+    )
     bus_set = [a for o in bus_overrides for a in ("--set", o)]
     rec_dir = out_dir / "recordings"
     # The plant's loop on one core, the daemon's on the other (issue 5: "with the plant
@@ -130,22 +139,42 @@ def run_demo(out_dir: Path, scenario: DemoScenario, transport: str = "auto",
     # deploy/rig-daemon.service sets): on a shared 2-core machine a normal-priority loop
     # thread is preempted by its own and the other process's helper threads. Where it
     # is refused, the processes say so (in their logs) and run without it.
-    rt = (["--set", f"loop.sched_fifo_priority={scenario.rt_priority}"]
-          if scenario.rt_priority else [])
+    rt = (
+        ["--set", f"loop.sched_fifo_priority={scenario.rt_priority}"]
+        if scenario.rt_priority
+        else []
+    )
     two = (os.cpu_count() or 1) >= 2
-    plant_cmd = [*RIG, "plant", "--quiet", *bus_set,
-                 "--set", f"plant_sim.roller.v_R={scenario.v_R}", *rt,
-                 *(["--set", "loop.cpu_affinity=[0]"] if two else [])]
-    daemon_cmd = [*RIG, "run", *bus_set, "--set", f"recorder.directory=\"{rec_dir}\"",
-                  "--set", "recorder.default_tag=\"demo\"", *rt,
-                  *(["--set", "loop.cpu_affinity=[1]"] if two else [])]
+    plant_cmd = [
+        *RIG,
+        "plant",
+        "--quiet",
+        *bus_set,
+        "--set",
+        f"plant_sim.roller.v_R={scenario.v_R}",
+        *rt,
+        *(["--set", "loop.cpu_affinity=[0]"] if two else []),
+    ]
+    daemon_cmd = [
+        *RIG,
+        "run",
+        *bus_set,
+        "--set",
+        f'recorder.directory="{rec_dir}"',
+        "--set",
+        'recorder.default_tag="demo"',
+        *rt,
+        *(["--set", "loop.cpu_affinity=[1]"] if two else []),
+    ]
     cfg = load_rig_config(None, bus_overrides)
     progress = _Progress()
     plant_log = (out_dir / "plant.log").open("w")
     daemon_log = (out_dir / "daemon.log").open("w")
-    say(f"demo: bus on {transport}"
+    say(
+        f"demo: bus on {transport}"
         + (" (SocketCAN vcan0)" if transport == "vcan" else " (zenoh on loopback)")
-        + f", roller at v_R = {scenario.v_R:g} m/s; logs in {out_dir}/")
+        + f", roller at v_R = {scenario.v_R:g} m/s; logs in {out_dir}/"
+    )
     plant = _spawn(plant_cmd, plant_log)
     say(f"demo: plant simulator started (pid {plant.pid}): {' '.join(plant_cmd[2:])}")
     daemon = _spawn(daemon_cmd, daemon_log)
@@ -156,8 +185,10 @@ def run_demo(out_dir: Path, scenario: DemoScenario, transport: str = "auto",
     failure: RigError | None = None
     try:
         client = OperatorClient(cfg.operator)
-        subs = [client.subscribe("telemetry/state", progress.on_state),
-                client.subscribe("events/transition", progress.on_transition)]
+        subs = [
+            client.subscribe("telemetry/state", progress.on_state),
+            client.subscribe("events/transition", progress.on_transition),
+        ]
         try:
             client.wait_for_daemon(scenario.ready_timeout_s)
         except OperationError as exc:
@@ -168,13 +199,19 @@ def run_demo(out_dir: Path, scenario: DemoScenario, transport: str = "auto",
             end = time.monotonic() + seconds
             while True:
                 if running and progress.snapshot().get("state") == "FAULT":
-                    raise RigError(f"the rig went to FAULT during '{phase}': "
-                                   f"{progress.snapshot().get('fault')}; torque is zero")
-                for name, log, proc in (("plant simulator", "plant", plant),
-                                        ("daemon", "daemon", daemon)):
+                    raise RigError(
+                        f"the rig went to FAULT during '{phase}': "
+                        f"{progress.snapshot().get('fault')}; torque is zero"
+                    )
+                for name, log, proc in (
+                    ("plant simulator", "plant", plant),
+                    ("daemon", "daemon", daemon),
+                ):
                     if proc.poll() is not None:
-                        raise RigError(f"the {name} exited with status {proc.returncode}; "
-                                       f"see {out_dir}/{log}.log")
+                        raise RigError(
+                            f"the {name} exited with status {proc.returncode}; "
+                            f"see {out_dir}/{log}.log"
+                        )
                 doc = progress.snapshot()
                 if doc:
                     say(_line(doc, phase))
@@ -186,29 +223,41 @@ def run_demo(out_dir: Path, scenario: DemoScenario, transport: str = "auto",
             end = time.monotonic() + timeout
             while progress.snapshot().get("state") != want:
                 if progress.snapshot().get("state") == "FAULT":
-                    raise RigError(f"the daemon is in FAULT: {progress.snapshot().get('fault')}; "
-                                   f"see {out_dir}/daemon.log")
+                    raise RigError(
+                        f"the daemon is in FAULT: {progress.snapshot().get('fault')}; "
+                        f"see {out_dir}/daemon.log"
+                    )
                 if time.monotonic() > end:
                     why = ""
                     try:
                         assert client is not None
                         st = client.status()
-                        why = "; ".join(filter(None, [
-                            st.get("telemetry", {}).get("fault", ""),
-                            *st.get("loop_warnings", [])]))
+                        why = "; ".join(
+                            filter(
+                                None,
+                                [
+                                    st.get("telemetry", {}).get("fault", ""),
+                                    *st.get("loop_warnings", []),
+                                ],
+                            )
+                        )
                     except OperationError:
                         pass
-                    raise RigError(f"the daemon did not reach {want} within {timeout:g} s "
-                                   f"(state {progress.snapshot().get('state')}"
-                                   + (f": {why}" if why else "")
-                                   + f"); see {out_dir}/daemon.log")
+                    raise RigError(
+                        f"the daemon did not reach {want} within {timeout:g} s "
+                        f"(state {progress.snapshot().get('state')}"
+                        + (f": {why}" if why else "")
+                        + f"); see {out_dir}/daemon.log"
+                    )
                 hold(0.25, f"wait {want}")
 
         def command(name: str, args: dict[str, Any] | None = None) -> None:
             assert client is not None
             ans = client.command(name, args)
-            say(f"demo: {name} {args or ''} -> "
-                f"{'accepted' if ans.get('accepted') else 'refused'}: {ans.get('reason', '')}")
+            say(
+                f"demo: {name} {args or ''} -> "
+                f"{'accepted' if ans.get('accepted') else 'refused'}: {ans.get('reason', '')}"
+            )
             if not ans.get("accepted"):
                 raise RigError(f"the daemon refused {name}: {ans.get('reason')}")
 
@@ -226,11 +275,15 @@ def run_demo(out_dir: Path, scenario: DemoScenario, transport: str = "auto",
                 doc = progress.snapshot()
                 if doc.get("state") != "FAULT" or attempt == 3:
                     raise
-                say(f"demo: the daemon is in FAULT before the start ({doc.get('fault', '')}); "
-                    "resetting it")
+                say(
+                    f"demo: the daemon is in FAULT before the start ({doc.get('fault', '')}); "
+                    "resetting it"
+                )
                 ans = client.command("reset")
-                say(f"demo: reset -> {'accepted' if ans.get('accepted') else 'refused'}: "
-                    f"{ans.get('reason', '')}")
+                say(
+                    f"demo: reset -> {'accepted' if ans.get('accepted') else 'refused'}: "
+                    f"{ans.get('reason', '')}"
+                )
         command("enable")
         hold(scenario.settle_s, "running", running=True)
         command("ref", {"y": scenario.step_y, "bridge": "both"})
@@ -263,8 +316,13 @@ def run_demo(out_dir: Path, scenario: DemoScenario, transport: str = "auto",
     return _summarise(recording, out_dir, scenario, tuple(progress.transitions), say)
 
 
-def _summarise(recording: Path | None, out_dir: Path, scenario: DemoScenario,
-               transitions: tuple[str, ...], say: Callable[[str], None]) -> DemoResult:
+def _summarise(
+    recording: Path | None,
+    out_dir: Path,
+    scenario: DemoScenario,
+    transitions: tuple[str, ...],
+    say: Callable[[str], None],
+) -> DemoResult:
     import numpy as np
 
     from rig.logread import load_topic
@@ -285,8 +343,9 @@ def _summarise(recording: Path | None, out_dir: Path, scenario: DemoScenario,
         t_step = float(tr[at_step[0]])
         t_back = float(tr[at_step[-1]])
         win = (t >= t_step) & (t <= t_back)
-        err = np.maximum(np.abs(laser["y_f"][win] - scenario.step_y),
-                         np.abs(laser["y_r"][win] - scenario.step_y))
+        err = np.maximum(
+            np.abs(laser["y_f"][win] - scenario.step_y), np.abs(laser["y_r"][win] - scenario.step_y)
+        )
         outside = np.nonzero(err > 0.05 * scenario.step_y)[0]
         tw = t[win]
         if outside.size == 0:
@@ -310,8 +369,9 @@ def _summarise(recording: Path | None, out_dir: Path, scenario: DemoScenario,
     ay.set_ylabel("lateral displacement [mm]")
     at.set_ylabel("torque command [N m]")
     at.set_xlabel("t [s] since the recording started")
-    ay.set_title(f"Main job: daemon and plant simulator, v_R = {scenario.v_R:g} m/s "
-                 f"({recording.name})")
+    ay.set_title(
+        f"Main job: daemon and plant simulator, v_R = {scenario.v_R:g} m/s ({recording.name})"
+    )
     for a in (ay, at):
         a.grid(True, lw=0.3)
         a.legend(fontsize=8)
@@ -319,9 +379,16 @@ def _summarise(recording: Path | None, out_dir: Path, scenario: DemoScenario,
     plt.close(fig)
     for tx in transitions:
         say(f"demo: transition {tx}")
-    say("demo: step settled within 5 % after "
+    say(
+        "demo: step settled within 5 % after "
         + (f"{settling:.3f} s" if settling is not None else "(did not settle)")
-        + f"; largest torque {max_tau:.2f} N m")
+        + f"; largest torque {max_tau:.2f} N m"
+    )
     say(f"demo: recording {recording} (`rig log info {recording}`), plot {plot}")
-    return DemoResult(recording=recording, plot=plot, transitions=transitions,
-                      settling_s=settling, max_tau=max_tau)
+    return DemoResult(
+        recording=recording,
+        plot=plot,
+        transitions=transitions,
+        settling_s=settling,
+        max_tau=max_tau,
+    )

@@ -197,14 +197,19 @@ def load_setup(
     doc = load_toml(p)
     unknown = sorted(set(doc) - {"plant_sim", "loop"})
     if unknown:
-        raise ConfigError(f"{p}: unknown table(s) {', '.join(map(repr, unknown))}; expected "
-                          "[plant_sim] and [loop] (the bus comes from the bus file)")
+        raise ConfigError(
+            f"{p}: unknown table(s) {', '.join(map(repr, unknown))}; expected "
+            "[plant_sim] and [loop] (the bus comes from the bus file)"
+        )
     bp = Path(bus_path) if bus_path is not None else DEFAULT_BUS_TOML
     bus_doc = load_toml(bp)
     if "bus" not in bus_doc:
         raise ConfigError(f"{bp}: missing table [bus]")
-    doc = {"plant_sim": doc.get("plant_sim", {}), "loop": doc.get("loop", {}),
-           "bus": bus_doc["bus"]}
+    doc = {
+        "plant_sim": doc.get("plant_sim", {}),
+        "loop": doc.get("loop", {}),
+        "bus": bus_doc["bus"],
+    }
     for item in overrides:
         head = item.split("=", 1)[0].strip().split(".", 1)[0]
         if head not in doc:
@@ -297,8 +302,7 @@ class PlantSimulator:
         self._stepper = self._steppers[0]
         self.v_R = self.levels[0]
         """Current roller speed of the model [m/s]."""
-        self._ramp_dt = cfg.roller.ramp_s / (len(self.levels) - 1) if len(self.levels) > 1 \
-            else _INF
+        self._ramp_dt = cfg.roller.ramp_s / (len(self.levels) - 1) if len(self.levels) > 1 else _INF
         self.x: NDArray[np.float64] = np.zeros(12)
         """Model state (plant/nonlinear.py order): dOmega relative to -v_R / r0."""
         # sensors
@@ -306,11 +310,15 @@ class PlantSimulator:
         sy = lf.signals[lf.index("y_f")]
         spsi = lf.signals[lf.index("psi_f")]
         s = cfg.sensor
-        for name, q, res in (("quant_y", s.quant_y, sy.scale), ("quant_psi", s.quant_psi,
-                                                                  spsi.scale)):
+        for name, q, res in (
+            ("quant_y", s.quant_y, sy.scale),
+            ("quant_psi", s.quant_psi, spsi.scale),
+        ):
             if 0.0 < q < res * (1.0 - 1e-9):
-                raise ConfigError(f"[plant_sim.sensor] {name} = {q!r} is finer than the DBC "
-                                  f"resolution {res!r} (the floor)")
+                raise ConfigError(
+                    f"[plant_sim.sensor] {name} = {q!r} is finer than the DBC "
+                    f"resolution {res!r} (the floor)"
+                )
         self.q_y = s.quant_y if s.quant_y > 0.0 else sy.scale
         """Quantisation step of y [m]."""
         self.q_psi = s.quant_psi if s.quant_psi > 0.0 else spsi.scale
@@ -507,8 +515,9 @@ class PlantSimulator:
             if abs(cmd[0] + cmd[1]) > tol or abs(cmd[2] + cmd[3]) > tol:
                 self.asymmetric_cycles += 1
         else:
-            state = int(ConverterState.READY if iface.torque_t is None
-                        else ConverterState.CMD_TIMEOUT)
+            state = int(
+                ConverterState.READY if iface.torque_t is None else ConverterState.CMD_TIMEOUT
+            )
         a = self._lag_a
         rs = self._rate_step
         cs = self.conv_state
@@ -570,7 +579,8 @@ class PlantSimulator:
             out[2 * b] = y
             out[2 * b + 1] = psi
             self.laser_state[b] = int(
-                LaserState.OUT_OF_RANGE if abs(y) > self.y_max or abs(psi) > self.psi_max
+                LaserState.OUT_OF_RANGE
+                if abs(y) > self.y_max or abs(psi) > self.psi_max
                 else LaserState.OK
             )
 
@@ -589,12 +599,12 @@ class PlantSimulator:
         for k in range(4):
             i = _I_MOTOR[k]
             if due(TX_FRAMES[i], t, dt) and drop[i] <= t:
-                iface.send_motor(k, omega0 + float(x[8 + k]), self.tau_act[k],
-                                 self.conv_state[k])
+                iface.send_motor(k, omega0 + float(x[8 + k]), self.tau_act[k], self.conv_state[k])
         if due("ROLLER", t, dt) and drop[_I_ROLLER] <= t:
             ramping = self._level + 1 < len(self.levels)
-            iface.send_roller(self.v_R, int(RollerState.RAMPING if ramping
-                                            else RollerState.AT_SPEED))
+            iface.send_roller(
+                self.v_R, int(RollerState.RAMPING if ramping else RollerState.AT_SPEED)
+            )
         degraded = t - self._last_overrun_t < self.cfg.degraded_hold_s
         self.plant_state = int(PlantState.DEGRADED if degraded else PlantState.RUNNING)
         if due("PLANT_STATUS", t, dt) and drop[_I_STATUS] <= t:
@@ -749,4 +759,3 @@ class PlantSimulator:
             command_errors=self.n_command_errors,
             jacobian_refreshes=sum(st.refreshes for st in self._steppers),
         )
-

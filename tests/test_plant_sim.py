@@ -44,8 +44,11 @@ from rig.signals import TorqueCommand
 
 CODEC = Codec.from_file()
 DT = 1e-3
-QUIET = ["plant_sim.sensor.noise_y=0.0", "plant_sim.sensor.noise_psi=0.0",
-         "plant_sim.sensor.latency_samples=0"]
+QUIET = [
+    "plant_sim.sensor.noise_y=0.0",
+    "plant_sim.sensor.noise_psi=0.0",
+    "plant_sim.sensor.latency_samples=0",
+]
 
 
 def _free_port() -> int:
@@ -120,8 +123,16 @@ def test_frames_on_the_wire_with_the_dbc_periods(rig: Rig) -> None:
     for k, m in rig.raw_frames:
         if m.arbitration_id != CODEC.frame("TORQUE_CMD").frame_id:
             per_id.setdefault(m.arbitration_id, []).append(k)
-    for name in ("LASER_F", "LASER_R", "MOTOR_FR", "MOTOR_FL", "MOTOR_RR", "MOTOR_RL",
-                 "ROLLER", "PLANT_STATUS"):
+    for name in (
+        "LASER_F",
+        "LASER_R",
+        "MOTOR_FR",
+        "MOTOR_FL",
+        "MOTOR_RR",
+        "MOTOR_RL",
+        "ROLLER",
+        "PLANT_STATUS",
+    ):
         f = CODEC.frame(name)
         assert f.cycle_time is not None
         every = round(f.cycle_time / DT)
@@ -234,18 +245,21 @@ def test_noise_statistics_at_the_dbc_resolution() -> None:
         r.close()
     n = len(ys)
     # rms = sqrt(sigma^2 + q^2 / 12): 1.04 um and 10.02 urad; 10 % is > 3 standard errors
-    assert statistics.pstdev(ys) == pytest.approx(math.hypot(1e-6, 1e-6 / math.sqrt(12)),
-                                                   rel=0.1)
-    assert statistics.pstdev(psis) == pytest.approx(math.hypot(10e-6, 2e-6 / math.sqrt(12)),
-                                                     rel=0.1)
+    assert statistics.pstdev(ys) == pytest.approx(math.hypot(1e-6, 1e-6 / math.sqrt(12)), rel=0.1)
+    assert statistics.pstdev(psis) == pytest.approx(
+        math.hypot(10e-6, 2e-6 / math.sqrt(12)), rel=0.1
+    )
     assert abs(statistics.fmean(ys)) < 4 * 1e-6 / math.sqrt(n)
     assert all(abs(y / 1e-6 - round(y / 1e-6)) < 1e-6 for y in ys)
     assert all(abs(p / 2e-6 - round(p / 2e-6)) < 1e-6 for p in psis)
 
 
 def test_coarse_quantisation_and_its_floor() -> None:
-    r = _make("plant_sim.sensor.noise_y=3e-6", "plant_sim.sensor.quant_y=1e-5",
-              "plant_sim.sensor.latency_samples=0")
+    r = _make(
+        "plant_sim.sensor.noise_y=3e-6",
+        "plant_sim.sensor.quant_y=1e-5",
+        "plant_sim.sensor.latency_samples=0",
+    )
     try:
         ys, _ = _laser_series(r, 3000)
     finally:
@@ -258,6 +272,7 @@ def test_coarse_quantisation_and_its_floor() -> None:
     def p_level(k: int) -> float:
         def cdf(v: float) -> float:
             return 0.5 * (1.0 + math.erf(v / (sig * math.sqrt(2.0))))
+
         return cdf((k + 0.5) * q) - cdf((k - 0.5) * q)
 
     rms = math.sqrt(sum((k * q) ** 2 * p_level(k) for k in range(-5, 6)))
@@ -293,8 +308,9 @@ def test_laser_out_of_range_is_flagged_and_not_used() -> None:
         r.step(3)
         assert r.sim.laser_state == [LaserState.OK, LaserState.OUT_OF_RANGE]
         rid = CODEC.frame("LASER_R").frame_id
-        states = [CODEC.decode("LASER_R", m.data)[2] for _, m in r.raw_frames
-                  if m.arbitration_id == rid]
+        states = [
+            CODEC.decode("LASER_R", m.data)[2] for _, m in r.raw_frames if m.arbitration_id == rid
+        ]
         assert states and all(s == LaserState.OUT_OF_RANGE for s in states)
         assert r.ctrl.laser.y_r == 0.0  # the controller keeps the last OK value
         r.step(10)
@@ -319,8 +335,10 @@ def test_corrupted_crc_is_counted_by_the_controller_and_flagged() -> None:
         assert r.counts("LASER_R").crc == 0
         h = r.ctrl.health(r.k * DT)
         assert not h.fault_injection_active and not h.laser_stale
-        assert [e for _, e in r.sim.events] == ["applied: corrupt_crc LASER_F for 0.05 s at 0.1 s",
-                                                 "ended: corrupt_crc LASER_F"]
+        assert [e for _, e in r.sim.events] == [
+            "applied: corrupt_crc LASER_F for 0.05 s at 0.1 s",
+            "ended: corrupt_crc LASER_F",
+        ]
     finally:
         r.close()
 
@@ -360,8 +378,10 @@ def test_dropped_frames_make_the_data_stale() -> None:
 
 
 def test_stuck_sensor_holds_its_value() -> None:
-    r = _make("plant_sim.sensor.latency_samples=0",
-              scenario=[Fault(0.05, FaultKind.STUCK_SENSOR, 0.05, "LASER_F")])
+    r = _make(
+        "plant_sim.sensor.latency_samples=0",
+        scenario=[Fault(0.05, FaultKind.STUCK_SENSOR, 0.05, "LASER_F")],
+    )
     try:
         vals = []
         for _ in range(150):
@@ -378,8 +398,9 @@ def test_stuck_sensor_holds_its_value() -> None:
 
 
 def test_error_burst_and_bus_off() -> None:
-    r = _make(scenario=[Fault(0.01, FaultKind.ERROR_BURST, count=7),
-                        Fault(0.05, FaultKind.BUS_OFF, 0.03)])
+    r = _make(
+        scenario=[Fault(0.01, FaultKind.ERROR_BURST, count=7), Fault(0.05, FaultKind.BUS_OFF, 0.03)]
+    )
     try:
         r.step(30)
         h = r.ctrl.health(r.k * DT)
@@ -395,9 +416,13 @@ def test_error_burst_and_bus_off() -> None:
 
 
 def test_clear_ends_every_fault() -> None:
-    r = _make(scenario=[Fault(0.01, FaultKind.DROP, 10.0, "LASER_F"),
-                        Fault(0.01, FaultKind.CORRUPT_CRC, 10.0, "LASER_R"),
-                        Fault(0.05, FaultKind.CLEAR)])
+    r = _make(
+        scenario=[
+            Fault(0.01, FaultKind.DROP, 10.0, "LASER_F"),
+            Fault(0.01, FaultKind.CORRUPT_CRC, 10.0, "LASER_R"),
+            Fault(0.05, FaultKind.CLEAR),
+        ]
+    )
     try:
         r.step(40)
         assert r.sim.fault_active
@@ -434,8 +459,9 @@ def test_skipped_periods_are_counted_not_simulated() -> None:
 def test_a_stalled_cycle_is_reported_as_overrun() -> None:
     """The real loop at 100 Hz (10 ms periods, so machine hiccups hardly overrun) with
     a 45 ms stall injected at 0.1 s."""
-    setup = _setup(*QUIET, "loop.rate_hz=100.0", "loop.timer_slack_s=0.0",
-                   "loop.switch_interval_s=0.0")
+    setup = _setup(
+        *QUIET, "loop.rate_hz=100.0", "loop.timer_slack_s=0.0", "loop.switch_interval_s=0.0"
+    )
     sim = PlantSimulator(setup, scenario=[Fault(0.1, FaultKind.STALL, 0.045)], codec=CODEC)
     raw = can.Bus(interface="virtual", channel=setup.bus.channel, receive_own_messages=False)
     sim.open()
@@ -460,8 +486,13 @@ def test_a_stalled_cycle_is_reported_as_overrun() -> None:
 
 
 def test_roller_ramp_keeps_wheel_speeds_continuous() -> None:
-    r = _make(*QUIET, "plant_sim.roller.v_R_start=1.0", "plant_sim.roller.v_R=2.0",
-              "plant_sim.roller.ramp_s=0.1", "plant_sim.roller.ramp_step=0.25")
+    r = _make(
+        *QUIET,
+        "plant_sim.roller.v_R_start=1.0",
+        "plant_sim.roller.v_R=2.0",
+        "plant_sim.roller.ramp_s=0.1",
+        "plant_sim.roller.ramp_step=0.25",
+    )
     try:
         assert r.sim.levels == pytest.approx((1.0, 1.25, 1.5, 1.75, 2.0))
         r0 = r.sim.params.r0
@@ -494,13 +525,17 @@ def test_example_scenarios_parse() -> None:
 
 def test_scenario_is_parsed_and_sorted(tmp_path: Path) -> None:
     p = tmp_path / "s.toml"
-    p.write_text('[[fault]]\nat = 2.0\nfault = "drop"\nframe = "ROLLER"\nduration = 0.1\n'
-                 '[[fault]]\nat = 0.5\nfault = "error_burst"\ncount = 3\n'
-                 '[[fault]]\nat = 1\nfault = "stuck_sensor"\nframe = "LASER_R"\nduration = 1\n')
+    p.write_text(
+        '[[fault]]\nat = 2.0\nfault = "drop"\nframe = "ROLLER"\nduration = 0.1\n'
+        '[[fault]]\nat = 0.5\nfault = "error_burst"\ncount = 3\n'
+        '[[fault]]\nat = 1\nfault = "stuck_sensor"\nframe = "LASER_R"\nduration = 1\n'
+    )
     faults = load_scenario(p)
-    assert faults == (Fault(0.5, FaultKind.ERROR_BURST, 0.0, None, 3),
-                      Fault(1.0, FaultKind.STUCK_SENSOR, 1.0, "LASER_R"),
-                      Fault(2.0, FaultKind.DROP, 0.1, "ROLLER"))
+    assert faults == (
+        Fault(0.5, FaultKind.ERROR_BURST, 0.0, None, 3),
+        Fault(1.0, FaultKind.STUCK_SENSOR, 1.0, "LASER_R"),
+        Fault(2.0, FaultKind.DROP, 0.1, "ROLLER"),
+    )
 
 
 @pytest.mark.parametrize(
@@ -510,15 +545,21 @@ def test_scenario_is_parsed_and_sorted(tmp_path: Path) -> None:
         ('fault = "drop"\nframe = "LASER_F"\nduration = 1', r"missing key 'at'"),
         ('at = 1\nframe = "LASER_F"', r"missing key 'fault'"),
         ('at = 1\nfault = "drop"\nduration = 1', r"'drop' needs 'frame' \(one of LASER_F"),
-        ('at = 1\nfault = "drop"\nframe = "TORQUE_CMD"\nduration = 1',
-         r"cannot act on frame 'TORQUE_CMD'"),
-        ('at = 1\nfault = "stuck_sensor"\nframe = "MOTOR_FR"\nduration = 1',
-         r"takes one of LASER_F, LASER_R"),
+        (
+            'at = 1\nfault = "drop"\nframe = "TORQUE_CMD"\nduration = 1',
+            r"cannot act on frame 'TORQUE_CMD'",
+        ),
+        (
+            'at = 1\nfault = "stuck_sensor"\nframe = "MOTOR_FR"\nduration = 1',
+            r"takes one of LASER_F, LASER_R",
+        ),
         ('at = 1\nfault = "corrupt_crc"\nframe = "LASER_F"', r"needs 'duration' > 0"),
         ('at = -1\nfault = "error_burst"', r"'at' = -1.0 s must be >= 0"),
         ('at = 1\nfault = "error_burst"\ncount = 0', r"'count' = 0 must be in 1..100"),
-        ('at = 1\nfault = "drop"\nframe = "LASER_F"\nduration = 1\nspeed = 3',
-         r"unknown key\(s\) 'speed'"),
+        (
+            'at = 1\nfault = "drop"\nframe = "LASER_F"\nduration = 1\nspeed = 3',
+            r"unknown key\(s\) 'speed'",
+        ),
         ('at = "soon"\nfault = "error_burst"', r"'at' must be a finite number"),
         ('at = 1\nfault = "stall"\nduration = 5', r"longer than the 1.0 s allowed"),
         ('at = 1\nfault = "bus_off"\nframe = "ROLLER"', r"'bus_off' takes no 'frame'"),
@@ -548,8 +589,12 @@ def test_bad_scenario_documents_are_refused(tmp_path: Path) -> None:
 
 
 def test_fault_json_round_trip() -> None:
-    for f in (Fault(None, FaultKind.DROP, 0.5, "LASER_F"), Fault(3.0, FaultKind.BUS_OFF),
-              Fault(None, FaultKind.ERROR_BURST, count=5), Fault(None, FaultKind.CLEAR)):
+    for f in (
+        Fault(None, FaultKind.DROP, 0.5, "LASER_F"),
+        Fault(3.0, FaultKind.BUS_OFF),
+        Fault(None, FaultKind.ERROR_BURST, count=5),
+        Fault(None, FaultKind.CLEAR),
+    ):
         assert fault_from_json(fault_to_json(f), "cmd") == f
     with pytest.raises(ConfigError, match="not valid JSON"):
         fault_from_json("{drop", "cmd")
@@ -573,8 +618,9 @@ def test_bad_setup_is_refused(tmp_path: Path) -> None:
 
 def test_fault_commands_and_status_over_zenoh() -> None:
     port = _free_port()
-    setup = _setup('plant_sim.command.enabled=true',
-                   f'plant_sim.command.zenoh.listen=["tcp/127.0.0.1:{port}"]')
+    setup = _setup(
+        "plant_sim.command.enabled=true", f'plant_sim.command.zenoh.listen=["tcp/127.0.0.1:{port}"]'
+    )
     r = Rig(setup)
     ch = setup.bus.channel
     try:
@@ -584,13 +630,13 @@ def test_fault_commands_and_status_over_zenoh() -> None:
             answer = None
             while answer is None and time.monotonic() < deadline:
                 try:
-                    answer = send_fault(session, ch, Fault(None, FaultKind.DROP, 0.02,
-                                                           "LASER_F"), timeout_s=0.5)
+                    answer = send_fault(
+                        session, ch, Fault(None, FaultKind.DROP, 0.02, "LASER_F"), timeout_s=0.5
+                    )
                 except ConfigError as exc:
                     assert "no plant answered" in str(exc)
             assert answer == "drop LASER_F for 0.02 s now"
-            replies = list(session.get(fault_key(ch), payload='{"fault": "explode"}',
-                                       timeout=2.0))
+            replies = list(session.get(fault_key(ch), payload='{"fault": "explode"}', timeout=2.0))
             err = json.loads(replies[0].ok.payload.to_string())["error"]
             assert "unknown fault 'explode'; known faults: drop" in err
             session.put(fault_key(ch), json.dumps({"fault": "error_burst", "count": 2}))
@@ -615,7 +661,6 @@ def test_fault_commands_and_status_over_zenoh() -> None:
         r.close()
 
 
-
 # -- the command line -------------------------------------------------------------------
 
 
@@ -624,9 +669,21 @@ def test_rig_plant_runs_a_scenario_and_reports(capsys: pytest.CaptureFixture[str
 
     ch = f"cli-{uuid.uuid4().hex}"
     scenario = CONFIG_DIR / "scenarios" / "laser-dropout.toml"
-    status = main(["plant", "--duration", "0.3", "--faults", str(scenario),
-                   "--set", 'bus.interface="virtual"', "--set", f'bus.channel="{ch}"',
-                   "--set", "plant_sim.command.enabled=false"])
+    status = main(
+        [
+            "plant",
+            "--duration",
+            "0.3",
+            "--faults",
+            str(scenario),
+            "--set",
+            'bus.interface="virtual"',
+            "--set",
+            f'bus.channel="{ch}"',
+            "--set",
+            "plant_sim.command.enabled=false",
+        ]
+    )
     out = capsys.readouterr().out
     assert status == 0
     assert "3 scheduled fault(s), no command session" in out

@@ -116,20 +116,36 @@ def test_two_process_closed_loop_tracks_a_2mm_step() -> None:
     channel = f"cl{uuid.uuid4().hex[:8]}"
     cfg = from_table(
         BusConfig,
-        {"interface": "zenoh", "channel": channel,
-         "zenoh": {"listen": [f"tcp/127.0.0.1:{bus_port}"]}},
+        {
+            "interface": "zenoh",
+            "channel": channel,
+            "zenoh": {"listen": [f"tcp/127.0.0.1:{bus_port}"]},
+        },
         "test [bus]",
     )
     iface = RigCanInterface(cfg)
     iface.configure()  # the controller listens; the plant connects (BusConfig.for_plant)
     proc = subprocess.Popen(
-        [sys.executable, "-c", "import sys; from rig.cli import main; sys.exit(main())",
-         "plant", "--quiet", "--duration", "60",
-         "--set", f'bus.channel="{channel}"',
-         "--set", f'bus.zenoh.listen=["tcp/127.0.0.1:{bus_port}"]',
-         "--set", f'plant_sim.command.zenoh.listen=["tcp/127.0.0.1:{cmd_port}"]',
-         "--set", f"loop.spin_s={SPIN_S}"],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        [
+            sys.executable,
+            "-c",
+            "import sys; from rig.cli import main; sys.exit(main())",
+            "plant",
+            "--quiet",
+            "--duration",
+            "60",
+            "--set",
+            f'bus.channel="{channel}"',
+            "--set",
+            f'bus.zenoh.listen=["tcp/127.0.0.1:{bus_port}"]',
+            "--set",
+            f'plant_sim.command.zenoh.listen=["tcp/127.0.0.1:{cmd_port}"]',
+            "--set",
+            f"loop.spin_s={SPIN_S}",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
     )
     out = err = ""
     loop: Loop | None = None
@@ -137,8 +153,10 @@ def test_two_process_closed_loop_tracks_a_2mm_step() -> None:
     try:
         iface.activate(0.0)
         ctrl = Controller(iface, RATE_HZ)
-        loop = Loop(ctrl, LoopConfig(rate_hz=RATE_HZ, switch_interval_s=1e-4,
-                                     timer_slack_s=1e-6, spin_s=SPIN_S))
+        loop = Loop(
+            ctrl,
+            LoopConfig(rate_hz=RATE_HZ, switch_interval_s=1e-4, timer_slack_s=1e-6, spin_s=SPIN_S),
+        )
         result: dict[str, Any] = {}
 
         def run() -> None:
@@ -159,8 +177,12 @@ def test_two_process_closed_loop_tracks_a_2mm_step() -> None:
             answer = None
             while answer is None and time.monotonic() < deadline:
                 try:
-                    answer = send_fault(s, channel, Fault(None, FaultKind.CORRUPT_CRC, 0.05,
-                                                          "LASER_F"), timeout_s=1.0)
+                    answer = send_fault(
+                        s,
+                        channel,
+                        Fault(None, FaultKind.CORRUPT_CRC, 0.05, "LASER_F"),
+                        timeout_s=1.0,
+                    )
                 except ConfigError as exc:
                     assert "no plant answered" in str(exc)
             assert answer is not None and answer.startswith("corrupt_crc LASER_F")
@@ -184,8 +206,10 @@ def test_two_process_closed_loop_tracks_a_2mm_step() -> None:
     late = [(t, yf, yr) for t, yf, yr in rec if t >= SETTLE_AFTER]
     assert len(late) >= 0.8 * HOLD * RATE_HZ, f"only {len(late)} samples after 1 s"
     worst = max(max(abs(yf - STEP), abs(yr - STEP)) for _, yf, yr in late)
-    summary = (f"rate {RATE_HZ:g} Hz; worst |y - 2 mm| after {SETTLE_AFTER} s: "
-               f"{worst * 1e6:.1f} um; plant stderr: {err[-2000:]}")
+    summary = (
+        f"rate {RATE_HZ:g} Hz; worst |y - 2 mm| after {SETTLE_AFTER} s: "
+        f"{worst * 1e6:.1f} um; plant stderr: {err[-2000:]}"
+    )
     print(summary)
     assert worst <= 0.05 * STEP, summary
     # the link worked and the plant reported itself; the injected CRC fault was counted

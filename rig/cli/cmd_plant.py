@@ -15,19 +15,43 @@ HELP = "run the nonlinear plant model in real time on the rig's CAN protocol (si
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--config", type=Path, default=None,
-                        help="plant-simulator TOML file (default config/plant-sim.toml)")
-    parser.add_argument("--bus", type=Path, default=None,
-                        help="bus TOML file with a [bus] table (default config/bus.toml)")
-    parser.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
-                        help="override a key of [plant_sim], [loop] or [bus] (repeatable), "
-                             "e.g. plant_sim.roller.v_R=4.0")
-    parser.add_argument("--duration", type=float, default=None, metavar="S",
-                        help="stop after S seconds of loop time (default: until SIGINT/SIGTERM)")
-    parser.add_argument("--faults", type=Path, default=None, metavar="SCENARIO.toml",
-                        help="fault scenario: [[fault]] tables with at, fault, duration, frame")
-    parser.add_argument("--quiet", action="store_true",
-                        help="print only warnings and the final summary")
+    parser.add_argument(
+        "--config",
+        type=Path,
+        default=None,
+        help="plant-simulator TOML file (default config/plant-sim.toml)",
+    )
+    parser.add_argument(
+        "--bus",
+        type=Path,
+        default=None,
+        help="bus TOML file with a [bus] table (default config/bus.toml)",
+    )
+    parser.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="SECTION.KEY=VALUE",
+        help="override a key of [plant_sim], [loop] or [bus] (repeatable), "
+        "e.g. plant_sim.roller.v_R=4.0",
+    )
+    parser.add_argument(
+        "--duration",
+        type=float,
+        default=None,
+        metavar="S",
+        help="stop after S seconds of loop time (default: until SIGINT/SIGTERM)",
+    )
+    parser.add_argument(
+        "--faults",
+        type=Path,
+        default=None,
+        metavar="SCENARIO.toml",
+        help="fault scenario: [[fault]] tables with at, fault, duration, frame",
+    )
+    parser.add_argument(
+        "--quiet", action="store_true", help="print only warnings and the final summary"
+    )
 
 
 def _report(sim: Any, last: dict[str, int], quiet: bool) -> None:
@@ -36,23 +60,26 @@ def _report(sim: Any, last: dict[str, int], quiet: bool) -> None:
 
     events = list(sim.events)
     n_ev = sim.n_events
-    for t, text in events[len(events) - min(len(events), n_ev - last["events"]):]:
+    for t, text in events[len(events) - min(len(events), n_ev - last["events"]) :]:
         if not quiet:
             print(f"plant: t={t:.3f} s fault {text}", flush=True)
     last["events"] = n_ev
     errors = list(sim.command_errors)
     n_err = sim.n_command_errors
-    for text in errors[len(errors) - min(len(errors), n_err - last["errors"]):]:
+    for text in errors[len(errors) - min(len(errors), n_err - last["errors"]) :]:
         print(f"warning: refused {text}", file=sys.stderr, flush=True)
     last["errors"] = n_err
     lost = sim.lost_periods
     if lost > last["lost"]:
         new = lost - last["lost"]
-        print(f"warning: plant cannot keep real time: {new} period(s) "
-              f"({new * sim.period * 1e3:.1f} ms) lost since the last report, "
-              f"{lost} in total ({sim.overruns} overruns); simulated time "
-              f"{sim.sim_time:.3f} s lags the loop by {lost * sim.period:.3f} s",
-              file=sys.stderr, flush=True)
+        print(
+            f"warning: plant cannot keep real time: {new} period(s) "
+            f"({new * sim.period * 1e3:.1f} ms) lost since the last report, "
+            f"{lost} in total ({sim.overruns} overruns); simulated time "
+            f"{sim.sim_time:.3f} s lags the loop by {lost * sim.period:.3f} s",
+            file=sys.stderr,
+            flush=True,
+        )
     last["lost"] = lost
     if sim.stats.cycles >= 2:
         cfg = sim.setup.loop
@@ -88,14 +115,22 @@ def run(args: argparse.Namespace) -> int:
     thread = threading.Thread(target=loop_thread, name="plant-loop")
     try:
         if not args.quiet:
-            cmd = (f"commands on {fault_key(bus.channel)} via "
-                   f"{list(setup.sim.command.zenoh.listen)}" if setup.sim.command.enabled
-                   else "no command session")
-            speed = f"{sim.levels[0]:g}" if len(sim.levels) == 1 else (
-                f"{sim.levels[0]:g} -> {sim.levels[-1]:g} in {setup.sim.roller.ramp_s:g} s")
-            print(f"plant: {sim.params.name}, v_R {speed} m/s, {setup.loop.rate_hz:g} Hz, "
-                  f"bus {bus.interface}:{bus.channel}, {len(scenario)} scheduled fault(s), "
-                  f"{cmd}", flush=True)
+            cmd = (
+                f"commands on {fault_key(bus.channel)} via {list(setup.sim.command.zenoh.listen)}"
+                if setup.sim.command.enabled
+                else "no command session"
+            )
+            speed = (
+                f"{sim.levels[0]:g}"
+                if len(sim.levels) == 1
+                else (f"{sim.levels[0]:g} -> {sim.levels[-1]:g} in {setup.sim.roller.ramp_s:g} s")
+            )
+            print(
+                f"plant: {sim.params.name}, v_R {speed} m/s, {setup.loop.rate_hz:g} Hz, "
+                f"bus {bus.interface}:{bus.channel}, {len(scenario)} scheduled fault(s), "
+                f"{cmd}",
+                flush=True,
+            )
         thread.start()
         last = {"events": 0, "errors": 0, "lost": 0}
         shown_rt = False
@@ -120,11 +155,15 @@ def run(args: argparse.Namespace) -> int:
     summ = res.summary if res is not None else None
     timing = ""
     if summ is not None:
-        timing = (f"; lateness p50/p99/max {summ.lateness_p50_s * 1e6:.0f}/"
-                  f"{summ.lateness_p99_s * 1e6:.0f}/{summ.lateness_max_s * 1e6:.0f} us")
-    print(f"plant: stopped after {st.cycles} cycles, simulated {st.sim_time:.3f} s, "
-          f"{st.overruns} overrun(s), {st.lost_periods} period(s) lost "
-          f"({st.lost_time_s * 1e3:.1f} ms), {st.torque_frames} torque frames, "
-          f"{st.asymmetric_cycles} asymmetric, {st.faults_applied} fault(s) applied{timing}",
-          flush=True)
+        timing = (
+            f"; lateness p50/p99/max {summ.lateness_p50_s * 1e6:.0f}/"
+            f"{summ.lateness_p99_s * 1e6:.0f}/{summ.lateness_max_s * 1e6:.0f} us"
+        )
+    print(
+        f"plant: stopped after {st.cycles} cycles, simulated {st.sim_time:.3f} s, "
+        f"{st.overruns} overrun(s), {st.lost_periods} period(s) lost "
+        f"({st.lost_time_s * 1e3:.1f} ms), {st.torque_frames} torque frames, "
+        f"{st.asymmetric_cycles} asymmetric, {st.faults_applied} fault(s) applied{timing}",
+        flush=True,
+    )
     return 0

@@ -10,10 +10,13 @@ loop over zenoh (``--bus zenoh``, the deployment: two processes on loopback).
 The plant's cost per cycle is its read + update + write (model step, sensors, frames),
 timed with ``perf_counter_ns`` into a preallocated array; reported as median, p99 and
 max, with the per-phase medians, the loop's overruns, skipped deadlines and lateness.
+The plant's MCAP recording (on by default in ``rig plant``) is off here unless
+``--record DIR`` is given, so the figures stay comparable with the earlier ones.
 
     .venv/bin/python bench/bench_plant.py                  # virtual bus, 20 s
     .venv/bin/python bench/bench_plant.py --bus zenoh      # controller in a child, zenoh
     .venv/bin/python bench/bench_plant.py --json out/bench_plant.json
+    .venv/bin/python bench/bench_plant.py --record /tmp/rec   # with the plant's recording
 """
 
 from __future__ import annotations
@@ -148,6 +151,13 @@ def main(argv: list[str] | None = None) -> int:
         help="override config/plant-sim.toml (e.g. loop.sched_fifo_priority=80)",
     )
     ap.add_argument("--json", type=Path, default=None, help="also write the figures as JSON")
+    ap.add_argument(
+        "--record",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="record as `rig plant` does, into DIR (default: recording off)",
+    )
     args = ap.parse_args(argv)
 
     channel = f"bench{uuid.uuid4().hex[:8]}"
@@ -164,12 +174,18 @@ def main(argv: list[str] | None = None) -> int:
             "bench [bus]",
         )
     listen = json.dumps(list(ctrl_cfg.zenoh.listen))
+    record = (
+        ["recorder.enabled=true", f"recorder.directory={json.dumps(str(args.record))}"]
+        if args.record is not None
+        else ["recorder.enabled=false"]
+    )
     setup = load_setup(
         overrides=[
             f'bus.interface="{args.bus}"',
             f'bus.channel="{channel}"',
             f"bus.zenoh.listen={listen}",
             "plant_sim.command.enabled=false",
+            *record,
             *args.set,
         ]
     )
@@ -266,6 +282,12 @@ def main(argv: list[str] | None = None) -> int:
         f"{figures['lateness_p99_us']:.0f}   max {figures['lateness_max_us']:.0f}"
     )
     print(f"  torque frames received {sim.iface.torque_frames}")
+    rec = sim.recorder.status()
+    figures["recording"] = {"path": rec.path, "written": rec.written, "dropped": rec.dropped}
+    if rec.path:
+        print(
+            f"  recording {rec.state}: {rec.path} ({rec.written} messages, {rec.dropped} dropped)"
+        )
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(figures, indent=2))

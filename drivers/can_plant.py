@@ -14,17 +14,23 @@ Fault injection: :meth:`sender` gives a frame's :class:`drivers.e2e.E2ESender`, 
 :meth:`send_error_frame` puts an error frame on the bus (transports that carry them:
 zenoh, virtual). Dropping a frame is not calling its ``send_*``.
 
+Recording: :attr:`PlantCanInterface.frame_tap` sees every raw frame in and out, as
+:class:`drivers.can_rig.RigCanInterface`'s does for the daemon.
+
 Nothing here raises, logs or blocks once active; failures are counted on :attr:`link`.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import cast
+
+import can
 
 from drivers.can_link import BusFactory, CanLink
 from drivers.can_rig import RX_FRAMES as RIG_RX_FRAMES
 from drivers.can_rig import TX_FRAMES as RIG_TX_FRAMES
-from drivers.can_rig import WHEELS
+from drivers.can_rig import WHEELS, FrameTap, _TapBus
 from drivers.codec import Codec, FrameCodec, SignalRangeError
 from drivers.e2e import E2ESender
 from drivers.interface import HardwareInterface, LifecycleState, ReturnType
@@ -90,6 +96,11 @@ class PlantCanInterface(HardwareInterface[PlantOutputs]):
         }
         self._frames = {f.name: f for f in self.link.tx_frames}
         self._receivers = tuple(self.link.receivers.values())
+        self.frame_tap: FrameTap | None = None
+        """Optional observer of every raw frame in and out (:data:`drivers.can_rig.FrameTap`:
+        received frames before their E2E check, error frames included; sent frames,
+        injected error frames included), e.g. for recording; set it before
+        :meth:`configure`. None (the default) costs nothing."""
         self._reset_data(0.0)
 
     def _reset_data(self, t: float) -> None:
@@ -112,6 +123,8 @@ class PlantCanInterface(HardwareInterface[PlantOutputs]):
 
     def on_configure(self) -> None:
         self.link.open()
+        if self.frame_tap is not None and self.link.bus is not None:
+            self.link.bus = cast(can.BusABC, _TapBus(self.link.bus, self.frame_tap))
 
     def on_activate(self, t: float) -> None:
         self._reset_data(t)

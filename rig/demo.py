@@ -5,6 +5,8 @@ zenoh over loopback by default, on SocketCAN vcan0 when the machine has it), dri
 the scenario through the operator interface exactly as an operator would (enable, step
 the lateral reference, hold, step back, disable), prints progress and state in the
 terminal, stops both processes, and plots the run from the daemon's MCAP recording.
+Both processes record into the same directory (``<out>/recordings``): the daemon's file
+is tagged ``demo``, the plant simulator's ``plant``; the summary names both.
 """
 
 from __future__ import annotations
@@ -43,16 +45,33 @@ class DemoResult:
     """What the demo leaves behind."""
 
     recording: Path | None
+    """The daemon's recording."""
     plot: Path | None
     transitions: tuple[str, ...]
     settling_s: float | None
     max_tau: float
+    plant_recording: Path | None = None
+    """The plant simulator's recording (None if it reported none)."""
 
 
 def vcan_available() -> bool:
     """True when a SocketCAN interface vcan0 exists and is up."""
     p = Path("/sys/class/net/vcan0/operstate")
     return p.exists() and p.read_text().strip() in ("up", "unknown")
+
+
+def _plant_recording(log: Path) -> Path | None:
+    """The recording ``rig plant`` named in its output ``log`` (None if none)."""
+    from rig.cli.cmd_plant import RECORDING_LINE
+
+    try:
+        text = log.read_text()
+    except OSError:
+        return None
+    for line in text.splitlines():
+        if line.startswith(RECORDING_LINE):
+            return Path(line[len(RECORDING_LINE) :].strip())
+    return None
 
 
 def _spawn(args: list[str], log: IO[str]) -> subprocess.Popen[str]:
@@ -145,6 +164,7 @@ def run_demo(
         else []
     )
     two = (os.cpu_count() or 1) >= 2
+    # the plant records next to the daemon (its own tag, "plant", from config/plant-sim.toml)
     plant_cmd = [
         *RIG,
         "plant",
@@ -152,6 +172,8 @@ def run_demo(
         *bus_set,
         "--set",
         f"plant_sim.roller.v_R={scenario.v_R}",
+        "--set",
+        f'recorder.directory="{rec_dir}"',
         *rt,
         *(["--set", "loop.cpu_affinity=[0]"] if two else []),
     ]
@@ -305,19 +327,27 @@ def run_demo(
         plant_log.close()
         daemon_log.close()
         say(f"demo: daemon exited with {rc_d}, plant simulator with {rc_p}")
+    plant_rec = _plant_recording(out_dir / "plant.log")
     if failure is not None:
         # leave the plot of what was recorded: it shows where the run went wrong
         if recording is not None and recording.exists():
             try:
-                _summarise(recording, out_dir, scenario, tuple(progress.transitions), say)
+                _summarise(
+                    recording, plant_rec, out_dir, scenario, tuple(progress.transitions), say
+                )
             except (RigError, ValueError, KeyError) as exc:
                 say(f"demo: no plot of the failed run: {exc}")
+                if plant_rec is not None:
+                    say(f"demo: plant simulator's recording {plant_rec}")
+        elif plant_rec is not None:
+            say(f"demo: plant simulator's recording {plant_rec}")
         raise failure
-    return _summarise(recording, out_dir, scenario, tuple(progress.transitions), say)
+    return _summarise(recording, plant_rec, out_dir, scenario, tuple(progress.transitions), say)
 
 
 def _summarise(
     recording: Path | None,
+    plant_rec: Path | None,
     out_dir: Path,
     scenario: DemoScenario,
     transitions: tuple[str, ...],
@@ -384,11 +414,17 @@ def _summarise(
         + (f"{settling:.3f} s" if settling is not None else "(did not settle)")
         + f"; largest torque {max_tau:.2f} N m"
     )
-    say(f"demo: recording {recording} (`rig log info {recording}`), plot {plot}")
+    say(f"demo: daemon's recording {recording} (`rig log info {recording}`), plot {plot}")
+    if plant_rec is not None and plant_rec.exists():
+        say(f"demo: plant simulator's recording {plant_rec} (`rig log info {plant_rec}`)")
+    else:
+        say(f"demo: the plant simulator reported no recording; see {out_dir}/plant.log")
+        plant_rec = None
     return DemoResult(
         recording=recording,
         plot=plot,
         transitions=transitions,
         settling_s=settling,
         max_tau=max_tau,
+        plant_recording=plant_rec,
     )

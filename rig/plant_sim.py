@@ -15,6 +15,13 @@ loop (:class:`rig.loop.Loop`) at its own rate (``[loop]`` of config/plant-sim.to
 - ``write(t, dt)``: send LASER_F/R, MOTOR_xx, ROLLER and PLANT_STATUS when due by their
   DBC periods (``PlantCanInterface.due``), minus the frames a fault drops.
 
+Recording: like the daemon, the simulator records to MCAP (:class:`rig.recorder.Recorder`,
+``[recorder]`` settings from config/recorder.toml with the plant's own keys of
+config/plant-sim.toml over them): the true model state, the applied torques, the
+lasers as sent, its loop timing, fault events and every raw CAN frame in and out (a
+frame tap on :class:`drivers.can_plant.PlantCanInterface`). The loop only pushes tuples
+(``Recorder.push`` never blocks); docs/plant-sim.md lists the channels.
+
 Time: ``t`` is the loop's time (deadline index times the period, so it jumps over
 skipped deadlines). The simulated time advances by exactly one nominal period per
 cycle; a period the loop skipped is not simulated but counted as lost real time
@@ -41,6 +48,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import can
 import numpy as np
 from numpy.typing import NDArray
 
@@ -54,13 +62,28 @@ from plant.integrate import Ros2
 from plant.nonlinear import make_rhs
 from plant.params import PlantParams, load_plant_params
 from rig.config import CONFIG_DIR, apply_overrides, bounded, from_table, load_toml
-from rig.errors import ConfigError, RigError
+from rig.errors import ConfigError, InitializationError, RigError
 from rig.faults import LASER_FRAMES, Fault, FaultKind, fault_from_json, fault_key, status_key
 from rig.loop import Loop, LoopResult
 from rig.loopstats import LoopStats
-from rig.rt import LoopConfig, loop_config_from_doc
+from rig.recorder import Field, Recorder, RecorderConfig, RecorderStatus
+from rig.rt import LoopConfig, describe, loop_config_from_doc
 
 DEFAULT_PLANT_SIM_TOML = CONFIG_DIR / "plant-sim.toml"
+
+PLANT_SIM_TABLES = ("plant_sim", "loop", "files", "recorder")
+"""Tables of config/plant-sim.toml."""
+OVERRIDE_SECTIONS = (*PLANT_SIM_TABLES, "bus")
+"""Sections a ``section.key=value`` override of :func:`load_setup` may name."""
+
+# Topics of the plant's recording (docs/plant-sim.md, "Recording").
+TOPIC_CAN_RX = "/can/rx"
+TOPIC_CAN_TX = "/can/tx"
+TOPIC_STATE = "/plant/state"
+TOPIC_TORQUE = "/plant/torque"
+TOPIC_LASER = "/plant/laser"
+TOPIC_TIMING = "/plant/timing"
+TOPIC_FAULTS = "/plant/faults"
 
 _I_LASER_F = TX_FRAMES.index("LASER_F")
 _I_LASER_R = TX_FRAMES.index("LASER_R")
@@ -177,12 +200,56 @@ class PlantSimConfig:
 
 
 @dataclass(frozen=True, slots=True)
+class PlantFilesConfig:
+    """``[files]`` of config/plant-sim.toml: other configuration files the plant reads,
+    relative to config/ unless absolute (as rig.toml's ``[files]`` for the daemon).
+
+    recorder: the shared recorder settings (table ``[recorder]``); the keys of
+    plant-sim.toml's own ``[recorder]`` table replace that file's.
+    """
+
+    recorder: str = bounded(default="recorder.toml")
+
+    def path(self, key: str, base: Path = CONFIG_DIR) -> Path:
+        """The file of ``key`` (a field name) as a path."""
+        p = Path(getattr(self, key))
+        return p if p.is_absolute() else base / p
+
+
+@dataclass(frozen=True, slots=True)
 class PlantSimSetup:
-    """Everything ``rig plant`` runs with: the simulator, its loop, its side of the bus."""
+    """Everything ``rig plant`` runs with: the simulator, its loop, its side of the bus,
+    its recorder settings, and where they came from (``path``, ``sources``,
+    ``overrides``; for the recording's resolved configuration)."""
 
     sim: PlantSimConfig
     loop: LoopConfig
     bus: BusConfig
+    recorder: RecorderConfig
+    files: PlantFilesConfig = dataclasses.field(default_factory=PlantFilesConfig)
+    path: str = ""
+    sources: dict[str, str] = dataclasses.field(default_factory=dict)
+    overrides: tuple[str, ...] = ()
+
+    def document(self, params: PlantParams | None = None) -> dict[str, Any]:
+        """The resolved configuration as one JSON-able document (for recordings): the
+        setup's sources and overrides, ``plant_sim``, ``loop``, ``bus`` (the plant's
+        mirrored side), ``recorder`` and, if given, the plant parameters."""
+        doc: dict[str, Any] = {
+            "setup": {
+                "path": self.path,
+                "sources": dict(self.sources),
+                "overrides": list(self.overrides),
+                "files": dataclasses.asdict(self.files),
+            },
+            "plant_sim": dataclasses.asdict(self.sim),
+            "loop": describe(self.loop),
+            "bus": dataclasses.asdict(self.bus),
+            "recorder": dataclasses.asdict(self.recorder),
+        }
+        if params is not None:
+            doc["plant"] = dataclasses.asdict(params)
+        return doc
 
 
 def load_setup(
@@ -190,17 +257,41 @@ def load_setup(
     overrides: Sequence[str] = (),
     bus_path: str | Path | None = None,
 ) -> PlantSimSetup:
-    """Load config/plant-sim.toml (``[plant_sim]``, ``[loop]``) and the ``[bus]`` table
-    of ``bus_path`` (default config/bus.toml), apply ``section.key=value`` overrides
-    (``plant_sim.*``, ``loop.*``, ``bus.*``), and mirror the bus for the plant side."""
+    """Load config/plant-sim.toml (``[plant_sim]``, ``[loop]``, ``[files]``,
+    ``[recorder]``), the ``[bus]`` table of ``bus_path`` (default config/bus.toml) and the
+    ``[recorder]`` table of ``[files] recorder`` (default config/recorder.toml), with
+    plant-sim.toml's ``[recorder]`` keys over it; apply ``section.key=value`` overrides
+    (``plant_sim.*``, ``loop.*``, ``bus.*``, ``files.*`` before the files are read,
+    ``recorder.*``), and mirror the bus for the plant side. Every problem is a
+    :class:`ConfigError` naming the file, the table and the key."""
     p = Path(path) if path is not None else DEFAULT_PLANT_SIM_TOML
     doc = load_toml(p)
-    unknown = sorted(set(doc) - {"plant_sim", "loop"})
+    unknown = sorted(set(doc) - set(PLANT_SIM_TABLES))
     if unknown:
         raise ConfigError(
             f"{p}: unknown table(s) {', '.join(map(repr, unknown))}; expected "
-            "[plant_sim] and [loop] (the bus comes from the bus file)"
+            f"{', '.join(f'[{t}]' for t in PLANT_SIM_TABLES)} (the bus comes "
+            "from the bus file)"
         )
+    for item in overrides:
+        head = item.split("=", 1)[0].strip().split(".", 1)[0]
+        if head not in OVERRIDE_SECTIONS:
+            raise ConfigError(
+                f"override {item!r}: section must be "
+                f"{', '.join(OVERRIDE_SECTIONS[:-1])} or {OVERRIDE_SECTIONS[-1]}"
+            )
+    mark = " (with overrides)" if overrides else ""
+    files_doc = apply_overrides(
+        {"files": doc.get("files", {})}, [o for o in overrides if o.strip().startswith("files.")]
+    )
+    files = from_table(PlantFilesConfig, files_doc["files"], f"{p}{mark} [files]")
+    own_rec = doc.get("recorder", {})
+    # the plant's own [recorder] keys, checked against their own file first
+    from_table(RecorderConfig, own_rec, f"{p} [recorder]")
+    rp = files.path("recorder")
+    rec_doc = load_toml(rp)
+    if "recorder" not in rec_doc or not isinstance(rec_doc["recorder"], dict):
+        raise ConfigError(f"{rp}: missing table [recorder]")
     bp = Path(bus_path) if bus_path is not None else DEFAULT_BUS_TOML
     bus_doc = load_toml(bp)
     if "bus" not in bus_doc:
@@ -209,17 +300,26 @@ def load_setup(
         "plant_sim": doc.get("plant_sim", {}),
         "loop": doc.get("loop", {}),
         "bus": bus_doc["bus"],
+        "recorder": {**rec_doc["recorder"], **own_rec},
     }
-    for item in overrides:
-        head = item.split("=", 1)[0].strip().split(".", 1)[0]
-        if head not in doc:
-            raise ConfigError(f"override {item!r}: section must be plant_sim, loop or bus")
-    doc = apply_overrides(doc, overrides)
-    where = f"{p}" + (" (with overrides)" if overrides else "")
+    doc = apply_overrides(doc, [o for o in overrides if not o.strip().startswith("files.")])
+    where = f"{p}{mark}"
     sim = from_table(PlantSimConfig, doc["plant_sim"], f"{where} [plant_sim]")
     loop = loop_config_from_doc(doc, f"{where} [loop]")
     bus = from_table(BusConfig, doc["bus"], f"{bp} [bus]").for_plant()
-    return PlantSimSetup(sim=sim, loop=loop, bus=bus)
+    recorder = from_table(
+        RecorderConfig, doc["recorder"], f"{rp} [recorder] with {p} [recorder]{mark}"
+    )
+    return PlantSimSetup(
+        sim=sim,
+        loop=loop,
+        bus=bus,
+        recorder=recorder,
+        files=files,
+        path=str(p),
+        sources={"bus": str(bp), "recorder": str(rp)},
+        overrides=tuple(overrides),
+    )
 
 
 # -- status ----------------------------------------------------------------------------
@@ -236,7 +336,8 @@ class PlantSimStatus:
     torque_frames: valid torque frames; asymmetric_cycles: cycles whose commands were
     not equal and opposite on a bridge; fault_active; faults_applied; command_errors;
     jacobian_refreshes: how often the integrator rebuilt its Jacobian because a wheel's
-    contact regime changed (each costs about 0.7 ms inside a cycle, plant/integrate.py).
+    contact regime changed (each costs about 0.7 ms inside a cycle, plant/integrate.py);
+    recorder: the recorder's status (state, path, counts, error).
     """
 
     t: float
@@ -256,6 +357,7 @@ class PlantSimStatus:
     faults_applied: int
     command_errors: int
     jacobian_refreshes: int
+    recorder: RecorderStatus
 
     def as_dict(self) -> dict[str, Any]:
         """The snapshot as JSON-ready data."""
@@ -389,6 +491,147 @@ class PlantSimulator:
         self._session: Any = None
         self._decls: list[Any] = []
         self._lock = threading.Lock()
+        # recording (docs/plant-sim.md "Recording")
+        self._t_ns = 0
+        """Log time of the current cycle [ns]: the loop's deadline on the monotonic clock
+        (``Loop.t0_ns + t``; just ``t`` when the cycle is stepped by hand)."""
+        self._skipped = 0
+        """Periods skipped just before the current cycle."""
+        self._refreshes_before = 0
+        """Jacobian refreshes of the integrators of the v_R levels already left."""
+        try:
+            dbc_text = setup.bus.dbc_path.read_text()
+        except OSError as exc:
+            raise InitializationError(f"cannot read the DBC {setup.bus.dbc_path}: {exc}") from exc
+        self.recorder = Recorder(
+            setup.recorder, dbc_text=dbc_text, resolved_config=setup.document(self.params)
+        )
+        """The plant's MCAP recorder; started by :meth:`open` when ``[recorder] enabled``."""
+        self.recorder_start_error = ""
+        """Why the recording did not start ("" if it did or was not asked for)."""
+        self._register_channels()
+        # the writer works between the plant's cycles, not during them (rig/recorder.py)
+        self.recorder.align_to_loop(self._loop_t0_ns, setup.loop.period_ns)
+        if setup.recorder.enabled:
+            self.iface.frame_tap = self._on_frame
+
+    def _loop_t0_ns(self) -> int:
+        loop = self.loop
+        return loop.t0_ns if loop is not None else 0
+
+    def _register_channels(self) -> None:
+        rec = self.recorder
+        bus = self.setup.bus.channel
+        self._ch_can_rx = rec.register_frame_channel(TOPIC_CAN_RX, bus=bus, direction="rx")
+        self._ch_can_tx = rec.register_frame_channel(TOPIC_CAN_TX, bus=bus, direction="tx")
+        names = (
+            "y_f",
+            "y_r",
+            "psi_f",
+            "psi_r",
+            "dy_f",
+            "dy_r",
+            "dpsi_f",
+            "dpsi_r",
+            "dOmega_fr",
+            "dOmega_fl",
+            "dOmega_rr",
+            "dOmega_rl",
+        )
+        units = (
+            "m",
+            "m",
+            "rad",
+            "rad",
+            "m/s",
+            "m/s",
+            "rad/s",
+            "rad/s",
+            "rad/s",
+            "rad/s",
+            "rad/s",
+            "rad/s",
+        )
+        self._ch_state = rec.register_channel(
+            TOPIC_STATE,
+            "rig.PlantModelState",
+            [
+                Field("t_sim", unit="s", description="simulated time (cycles x period)"),
+                Field("v_R", unit="m/s", description="roller surface speed"),
+                *(
+                    Field(n, unit=u, description="model state (plant/nonlinear.py)")
+                    for n, u in zip(names, units, strict=True)
+                ),
+            ],
+            description="True state of the nonlinear model after this cycle's step; "
+            "wheel speed omega_ij = -v_R / r0 + dOmega_ij",
+        )
+        wheels = ("fr", "fl", "rr", "rl")
+        self._ch_torque = rec.register_channel(
+            TOPIC_TORQUE,
+            "rig.PlantTorque",
+            [
+                *(
+                    Field(f"cmd_{w}", unit="N m", description="newest valid TORQUE_CMD")
+                    for w in wheels
+                ),
+                *(Field(f"tau_{w}", unit="N m", description="converter output") for w in wheels),
+                Field("tau_f", unit="N m", description="into the model: (tau_fr - tau_fl) / 2"),
+                Field("tau_r", unit="N m", description="into the model: (tau_rr - tau_rl) / 2"),
+                Field("fresh", "boolean", description="a torque frame within cmd_timeout_s"),
+                Field("conv_state", "integer", description="ConverterState of all four"),
+            ],
+            description="Torques of the four converters and the bridge torques applied",
+        )
+        self._ch_laser = rec.register_channel(
+            TOPIC_LASER,
+            "rig.PlantLaser",
+            [
+                Field("y_f", unit="m", description="LASER_F value (noise, latency, quantised)"),
+                Field("psi_f", unit="rad", description="LASER_F value"),
+                Field("y_r", unit="m", description="LASER_R value"),
+                Field("psi_r", unit="rad", description="LASER_R value"),
+                Field("laser_state_f", "integer", description="LaserState (1 out of range)"),
+                Field("laser_state_r", "integer", description="LaserState"),
+                Field("sent_f", "boolean", description="LASER_F sent this cycle"),
+                Field("sent_r", "boolean", description="LASER_R sent this cycle"),
+            ],
+            description="Laser readings as the plant sends them (the frame clamps values "
+            "beyond the DBC range)",
+        )
+        self._ch_timing = rec.register_channel(
+            TOPIC_TIMING,
+            "rig.PlantTiming",
+            [
+                Field("dt", unit="s", description="actual period of this cycle"),
+                Field("lateness", unit="s", description="previous cycle's start lateness"),
+                Field("read", unit="s", description="previous cycle's read time"),
+                Field("update", unit="s", description="previous cycle's update time"),
+                Field("write", unit="s", description="previous cycle's write time"),
+                Field("skipped", "integer", description="periods lost just before this cycle"),
+                Field("overruns", "integer", description="overruns so far"),
+                Field("lost_periods", "integer", description="periods lost so far"),
+                Field("plant_state", "integer", description="PlantState (2 DEGRADED)"),
+                Field("jacobian_refreshes", "integer", description="so far"),
+            ],
+            description="The plant's own loop timing and lost real time",
+        )
+        self._ch_faults = rec.register_fault_channel(TOPIC_FAULTS)
+
+    # The frame tap (drivers/can_rig.py FrameTap): called inside iface.read/write.
+    def _on_frame(self, msg: can.Message, sent: bool) -> None:
+        self.recorder.push_frame(
+            self._ch_can_tx if sent else self._ch_can_rx,
+            self._t_ns,
+            msg.arbitration_id,
+            msg.is_fd,
+            msg.is_extended_id,
+            msg.is_error_frame,
+            msg.dlc,
+            msg.data,
+            msg.bitrate_switch,
+            msg.error_state_indicator,
+        )
 
     # -- lifecycle -----------------------------------------------------------------------
 
@@ -402,17 +645,25 @@ class PlantSimulator:
         except BaseException:
             self.close()
             raise
+        if self.setup.recorder.enabled:
+            try:
+                self.recorder.start()
+            except RigError as exc:  # the plant runs on without a recording, and says so
+                self.recorder_start_error = str(exc)
 
     def close(self) -> None:
-        """Close the command session and the bus (idempotent)."""
-        for d in self._decls:
-            with contextlib.suppress(Exception):  # already gone with the session
-                d.undeclare()
-        self._decls = []
-        session, self._session = self._session, None
-        if session is not None:
-            session.close()
-        self.iface.cleanup()
+        """Close the command session and the bus, finish the recording (idempotent)."""
+        try:
+            for d in self._decls:
+                with contextlib.suppress(Exception):  # already gone with the session
+                    d.undeclare()
+            self._decls = []
+            session, self._session = self._session, None
+            if session is not None:
+                session.close()
+            self.iface.cleanup()
+        finally:
+            self.recorder.stop()
 
     def _open_commands(self) -> None:
         ch = self.setup.bus.channel
@@ -430,6 +681,8 @@ class PlantSimulator:
             with self._lock:
                 self.command_errors.append(str(exc))
                 self.n_command_errors += 1
+            # the command thread, not the loop: log time is the monotonic clock now
+            self.recorder.push(self._ch_faults, time.monotonic_ns(), ("refused", str(exc)))
             raise
         self.inject(fault)
         return fault.describe()
@@ -477,12 +730,16 @@ class PlantSimulator:
     def read(self, t: float, dt: float) -> None:
         """Take in frames and faults at loop time ``t`` [s]; count skipped periods."""
         self._t = t
+        loop = self.loop
+        self._t_ns = (loop.t0_ns if loop is not None else 0) + round(t * 1e9)
         gap = t - self._t_prev
+        skipped = 0
         if gap > 1.5 * self.period:
             skipped = round(gap / self.period) - 1
             self.overruns += 1
             self.lost_periods += skipped
             self._last_overrun_t = t
+        self._skipped = skipped
         self._t_prev = t
         self.iface.read(t, dt)
         commands = self._commands
@@ -543,12 +800,36 @@ class PlantSimulator:
         else:
             self.x = x
         self._sense(t)
+        rec = self.recorder
+        if rec.recording:  # tuples of floats, ints and bools only; push never blocks
+            t_ns = self._t_ns
+            push = rec.push
+            push(self._ch_state, t_ns, (self.sim_time, self.v_R, *self.x.tolist()))
+            push(
+                self._ch_torque,
+                t_ns,
+                (
+                    cmd[0],
+                    cmd[1],
+                    cmd[2],
+                    cmd[3],
+                    act[0],
+                    act[1],
+                    act[2],
+                    act[3],
+                    tau_f,
+                    tau_r,
+                    fresh,
+                    state,
+                ),
+            )
 
     def _next_level(self, x: NDArray[np.float64]) -> None:
         """Switch to the next v_R level: omega_ij is kept, so dOmega is re-based."""
         v_old = self.v_R
         self._level += 1
         v_new = self.levels[self._level]
+        self._refreshes_before += self._stepper.refreshes
         x = x.copy()
         x[8:12] += (v_new - v_old) / self.params.r0
         self.x = x
@@ -590,10 +871,12 @@ class PlantSimulator:
         due = iface.due
         drop = self._drop_until
         out = self.laser_out
+        ls = self.laser_state
+        sent_f = sent_r = False
         if due("LASER_F", t, dt) and drop[_I_LASER_F] <= t:
-            iface.send_laser("f", out[0], out[1], self.laser_state[0])
+            sent_f = iface.send_laser("f", out[0], out[1], ls[0])
         if due("LASER_R", t, dt) and drop[_I_LASER_R] <= t:
-            iface.send_laser("r", out[2], out[3], self.laser_state[1])
+            sent_r = iface.send_laser("r", out[2], out[3], ls[1])
         omega0 = -self.v_R / self.params.r0
         x = self.x
         for k in range(4):
@@ -616,14 +899,43 @@ class PlantSimulator:
         if self._pending_bus_off:
             iface.send_error_frame(bus_off=True)
             self._pending_bus_off = False
+        rec = self.recorder
+        if rec.recording:
+            t_ns = self._t_ns
+            push = rec.push
+            push(
+                self._ch_laser, t_ns, (out[0], out[1], out[2], out[3], ls[0], ls[1], sent_f, sent_r)
+            )
+            stats = self.stats  # the previous cycle's phases (this one is not stored yet)
+            j = stats._i - 1
+            if j < 0:
+                j = stats.stats_window - 1
+            push(
+                self._ch_timing,
+                t_ns,
+                (
+                    dt,
+                    stats._lateness[j] * 1e-9,
+                    stats._read[j] * 1e-9,
+                    stats._update[j] * 1e-9,
+                    stats._write[j] * 1e-9,
+                    self._skipped,
+                    self.overruns,
+                    self.lost_periods,
+                    self.plant_state,
+                    self._refreshes_before + self._stepper.refreshes,
+                ),
+            )
         if t >= self._t_end:
             self.request_stop()
 
     # -- faults (loop thread) ------------------------------------------------------------
 
-    def _event(self, t: float, text: str) -> None:
+    def _event(self, t: float, code: str, text: str) -> None:
         self.events.append((t, text))
         self.n_events += 1
+        # rare (a fault applied or ended): two short strings are fine in the loop
+        self.recorder.push(self._ch_faults, self._t_ns, (code, text))
 
     def _schedule(self, fault: Fault) -> None:
         at = fault.at if fault.at is not None else 0.0
@@ -644,7 +956,7 @@ class PlantSimulator:
     def _apply(self, fault: Fault, t: float) -> None:
         kind = fault.kind
         self.faults_applied += 1
-        self._event(t, f"applied: {fault.describe()}")
+        self._event(t, kind.value, f"applied: {fault.describe()}")
         i = TX_FRAMES.index(fault.frame) if fault.frame is not None else -1
         if kind is FaultKind.DROP:
             self._drop_until[i] = max(self._drop_until[i], self._until(t, fault))
@@ -700,31 +1012,31 @@ class PlantSimulator:
                 nxt = min(nxt, u)
             elif sender.corrupt_crc:
                 sender.corrupt_crc = False
-                self._event(t, f"ended: corrupt_crc {name}")
+                self._event(t, "corrupt_crc_ended", f"ended: corrupt_crc {name}")
             u = self._freeze_until[i]
             if u > t:
                 nxt = min(nxt, u)
             elif sender.frozen:
                 sender.frozen = False
-                self._event(t, f"ended: freeze_counter {name}")
+                self._event(t, "freeze_counter_ended", f"ended: freeze_counter {name}")
             u = self._drop_until[i]
             if u > t:
                 nxt = min(nxt, u)
             elif u > -_INF:
                 self._drop_until[i] = -_INF
-                self._event(t, f"ended: drop {name}")
+                self._event(t, "drop_ended", f"ended: drop {name}")
         for b, u in enumerate(self._stuck_until):
             if u > t:
                 nxt = min(nxt, u)
             elif u > -_INF:
                 self._stuck_until[b] = -_INF
-                self._event(t, f"ended: stuck_sensor {LASER_FRAMES[b]}")
+                self._event(t, "stuck_sensor_ended", f"ended: stuck_sensor {LASER_FRAMES[b]}")
         if self._bus_off_until > t:
             nxt = min(nxt, self._bus_off_until)
         elif self._bus_off_until > -_INF:
             self._bus_off_until = -_INF
             self.iface.link.send(error_frame(restarted=True))
-            self._event(t, "ended: bus_off (restarted error frame sent)")
+            self._event(t, "bus_off_ended", "ended: bus_off (restarted error frame sent)")
         if self._active_until > t:
             nxt = min(nxt, self._active_until)
         self._next_expiry = nxt
@@ -758,4 +1070,5 @@ class PlantSimulator:
             faults_applied=self.faults_applied,
             command_errors=self.n_command_errors,
             jacobian_refreshes=sum(st.refreshes for st in self._steppers),
+            recorder=self.recorder.status(),
         )

@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 import can
+import numpy as np
 import pytest
 
 from drivers.can_rig import ConverterState, LaserState, PlantState, RigCanInterface, RollerState
@@ -26,6 +27,9 @@ from drivers.codec import Codec
 from drivers.e2e import E2ESender
 from drivers.registry import BusConfig
 from drivers.zenoh_session import ZenohSessionConfig, closing_session
+from plant.integrate import Ros2
+from plant.nonlinear import make_rhs
+from rig import logread
 from rig.config import CONFIG_DIR
 from rig.errors import ConfigError
 from rig.faults import (
@@ -59,8 +63,14 @@ def _free_port() -> int:
 
 
 def _setup(*overrides: str, channel: str | None = None) -> PlantSimSetup:
+    """Recording off unless an override turns it on (see _recorded)."""
     ch = channel or f"ps-{uuid.uuid4().hex}"
-    base = ['bus.interface="virtual"', f'bus.channel="{ch}"', "plant_sim.command.enabled=false"]
+    base = [
+        'bus.interface="virtual"',
+        f'bus.channel="{ch}"',
+        "plant_sim.command.enabled=false",
+        "recorder.enabled=false",
+    ]
     return load_setup(overrides=[*base, *overrides])
 
 
@@ -601,7 +611,9 @@ def test_fault_json_round_trip() -> None:
 
 
 def test_bad_setup_is_refused(tmp_path: Path) -> None:
-    with pytest.raises(ConfigError, match=r"section must be plant_sim, loop or bus"):
+    with pytest.raises(
+        ConfigError, match=r"section must be plant_sim, loop, files, recorder or bus"
+    ):
         load_setup(overrides=["plant.x=1"])
     with pytest.raises(ConfigError, match=r"\[plant_sim\]\.sensor: unknown key"):
         load_setup(overrides=["plant_sim.sensor.gain=2"])
@@ -611,6 +623,253 @@ def test_bad_setup_is_refused(tmp_path: Path) -> None:
     p.write_text("[plant_sim]\n[bus]\n")
     with pytest.raises(ConfigError, match=r"unknown table\(s\) 'bus'"):
         load_setup(p)
+
+
+# -- recording ----------------------------------------------------------------------------
+
+PLANT_TOPICS = {
+    "/can/rx",
+    "/can/tx",
+    "/plant/state",
+    "/plant/torque",
+    "/plant/laser",
+    "/plant/timing",
+    "/plant/faults",
+    "/rig/recorder/status",
+}
+
+
+def _recorded(tmp_path: Path, *overrides: str, scenario: Sequence[Fault] = ()) -> Rig:
+    return Rig(
+        _setup("recorder.enabled=true", f'recorder.directory="{tmp_path}"', *overrides), scenario
+    )
+
+
+def _run_recorded(r: Rig, n_idle: int, n_step: int, command: TorqueCommand) -> Path:
+    """n_idle cycles without torque frames, n_step with ``command``; returns the file."""
+    try:
+        r.step(n_idle)
+        r.step(n_step, command)
+    finally:
+        r.close()
+    st = r.sim.recorder.status()
+    assert st.state == "stopped" and st.error == ""
+    return Path(st.path)
+
+
+def test_plant_records_every_channel(tmp_path: Path) -> None:
+    faults = [
+        Fault(0.1, FaultKind.DROP, 0.02, "LASER_F"),
+        Fault(0.15, FaultKind.ERROR_BURST, count=2),
+    ]
+    r = _recorded(tmp_path, scenario=faults)
+    path = _run_recorded(r, 50, 250, TorqueCommand(0.2, -0.1))
+    assert path.parent == tmp_path and path.name.endswith("-plant.mcap")
+    info = logread.read_info(path)
+    assert info.complete and info.drops == 0 and info.invalid == 0
+    counts = {c.topic: c.count for c in info.channels}
+    assert set(counts) == PLANT_TOPICS
+    for topic in ("/plant/state", "/plant/torque", "/plant/laser", "/plant/timing"):
+        assert counts[topic] == 300, topic  # one per cycle
+    assert [(m.data["code"], m.log_time_ns) for m in info.faults] == [
+        ("drop", 100_000_000),
+        ("drop_ended", 120_000_000),
+        ("error_burst", 150_000_000),
+    ]
+    units = {c.topic: c.schema for c in info.channels}["/plant/state"]["properties"]
+    assert units["y_f"]["description"].endswith("[m]")
+    assert units["dpsi_r"]["description"].endswith("[rad/s]")
+    # the DBC and the resolved configuration travel inside the file
+    assert logread.read_attachment(path, "rig.dbc").decode() == r.sim.setup.bus.dbc_path.read_text()
+    doc = json.loads(logread.read_attachment(path, "config.json"))
+    assert doc["plant_sim"]["sensor"]["latency_samples"] == 1
+    assert doc["recorder"]["default_tag"] == "plant"
+    assert doc["recorder"]["directory"] == str(tmp_path)
+    assert doc["plant"]["name"] == r.sim.params.name
+    assert doc["bus"]["channel"] == r.sim.setup.bus.channel
+    assert f'recorder.directory="{tmp_path}"' in doc["setup"]["overrides"]
+    # the injected error frames are among the frames sent
+    errors = [f for f in logread.iter_frames(path, "/can/tx") if f.is_error]
+    assert len(errors) == 2 and all(f.t_ns == 150_000_000 for f in errors)
+
+
+def test_logged_state_follows_the_model_under_a_torque_step(tmp_path: Path) -> None:
+    r = _recorded(tmp_path, *QUIET)
+    path = _run_recorded(r, 50, 400, TorqueCommand(0.3, -0.2))
+    tq = logread.load_topic(path, "/plant/torque")
+    st = logread.load_topic(path, "/plant/state")
+    assert (tq["t_ns"] == np.arange(450) * 1_000_000).all()
+    assert (st["t_ns"] == tq["t_ns"]).all()
+    # the converters: nothing before the first valid torque frame (the first frame at
+    # cycle 50 only synchronises the E2E counter), then what each motor got
+    assert not tq["fresh"][:51].any() and tq["fresh"][51:].all()
+    assert (tq["conv_state"][:51] == ConverterState.READY).all()
+    assert (tq["conv_state"][51:] == ConverterState.ENABLED).all()
+    assert tq["cmd_fr"][51:] == pytest.approx(0.3) and tq["cmd_fl"][51:] == pytest.approx(-0.3)
+    assert tq["cmd_rr"][51:] == pytest.approx(-0.2) and tq["cmd_rl"][51:] == pytest.approx(0.2)
+    assert (tq["tau_f"][:51] == 0.0).all() and tq["tau_f"][51:] == pytest.approx(0.3)
+    assert tq["tau_r"][51:] == pytest.approx(-0.2)
+    assert (tq["tau_f"] == 0.5 * (tq["tau_fr"] - tq["tau_fl"])).all()
+    # the logged state is the model driven by the logged torques, step by step
+    p = r.sim.params
+    stepper = Ros2.about_equilibrium(make_rhs(p, 2.0), DT, 1)
+    x = np.zeros(12)
+    names = (
+        "y_f",
+        "y_r",
+        "psi_f",
+        "psi_r",
+        "dy_f",
+        "dy_r",
+        "dpsi_f",
+        "dpsi_r",
+        "dOmega_fr",
+        "dOmega_fl",
+        "dOmega_rr",
+        "dOmega_rl",
+    )
+    logged = np.column_stack([st[n] for n in names])
+    for k in range(450):
+        x = stepper.step(x, (float(tq["tau_f"][k]), float(tq["tau_r"][k])))
+        np.testing.assert_allclose(logged[k], x, rtol=0.0, atol=1e-12, err_msg=f"cycle {k}")
+    assert logged[-1].tolist() == r.sim.x.tolist()
+    assert st["t_sim"] == pytest.approx((np.arange(450) + 1) * DT)
+    assert (st["v_R"] == 2.0).all()
+    # and it moved: a positive tau_f pushes y_f one way, the opposite tau_r y_r the other
+    assert (st["y_f"][:51] == 0.0).all()
+    assert abs(st["y_f"][-1]) > 1e-5 and np.sign(st["y_f"][-1]) != np.sign(st["y_r"][-1])
+    # without noise and latency the lasers show the state, quantised to the DBC step
+    la = logread.load_topic(path, "/plant/laser")
+    assert np.abs(la["y_f"] - st["y_f"]).max() <= 0.5e-6 + 1e-12
+    assert np.abs(la["psi_r"] - st["psi_r"]).max() <= 1e-6 + 1e-12
+
+
+def test_logged_can_frames_decode_to_the_logged_values(tmp_path: Path) -> None:
+    """With the default noise and latency: LASER_F/R in /can/tx decode (with the DBC
+    from the file) to the logged laser values of the same cycle, TORQUE_CMD in /can/rx
+    to the logged commands (from the second frame: the first only synchronises the E2E
+    counter and is recorded, before its check, but not used)."""
+    r = _recorded(tmp_path, scenario=[Fault(0.2, FaultKind.DROP, 0.03, "LASER_R")])
+    path = _run_recorded(r, 20, 280, TorqueCommand(0.25, 0.1))
+    dbc = tmp_path / "from-log.dbc"
+    dbc.write_bytes(logread.read_attachment(path, "rig.dbc"))
+    codec = Codec.from_file(dbc)
+    laser = logread.load_topic(path, "/plant/laser")
+    st = logread.load_topic(path, "/plant/state")
+    tq = logread.load_topic(path, "/plant/torque")
+    row = {int(t): i for i, t in enumerate(laser["t_ns"])}
+    n = {"f": 0, "r": 0}
+    torque_frames = 0
+    for f in logread.iter_frames(path):
+        if f.is_error:
+            continue
+        name = codec.frame(f.can_id).name
+        i = row[f.t_ns]
+        if name in ("LASER_F", "LASER_R"):
+            assert f.direction == "tx"
+            b = name[-1].lower()
+            d = codec.frame(name).decode_dict(f.data)
+            assert laser[f"sent_{b}"][i]
+            assert d[f"y_{b}"] == pytest.approx(laser[f"y_{b}"][i], abs=1e-12)
+            assert d[f"psi_{b}"] == pytest.approx(laser[f"psi_{b}"][i], abs=1e-12)
+            assert d[f"laser_state_{b}"] == laser[f"laser_state_{b}"][i]
+            n[b] += 1
+        elif name == "TORQUE_CMD":
+            assert f.direction == "rx"
+            d = codec.frame(name).decode_dict(f.data)
+            for w in ("fr", "fl", "rr", "rl"):
+                assert tq[f"cmd_{w}"][i] == (d[f"tau_{w}"] if torque_frames else 0.0)
+            torque_frames += 1
+    assert n == {"f": 300, "r": 270}
+    assert n["f"] == laser["sent_f"].sum() and n["r"] == laser["sent_r"].sum()
+    assert torque_frames == 280
+    # noise and one sample of latency: the value sent at k is the state of k - 1
+    err = laser["y_f"][1:] - st["y_f"][:-1]
+    assert 0.3e-6 < np.std(err) < 3e-6 and np.abs(err).max() < 8e-6
+    assert abs(st["y_f"][-1]) > 1e-5  # the torque moved the bridge beyond the noise
+
+
+def test_recording_off_and_a_failed_start(tmp_path: Path) -> None:
+    r = Rig(_setup(f'recorder.directory="{tmp_path}"'))  # _setup: recorder.enabled=false
+    try:
+        assert r.sim.iface.frame_tap is None
+        r.step(20, TorqueCommand(0.1, 0.1))
+        assert r.sim.recorder.status().state == "idle"
+    finally:
+        r.close()
+    assert list(tmp_path.iterdir()) == []
+    # a recording that cannot start leaves the plant running, and says why
+    blocker = tmp_path / "not-a-dir"
+    blocker.write_text("")
+    r = _recorded(blocker)
+    try:
+        assert "cannot create" in r.sim.recorder_start_error
+        r.step(20, TorqueCommand(0.1, 0.1))
+        assert r.sim.cycles == 20 and r.ctrl.laser is not None
+        assert r.sim.status().recorder.state == "failed"
+    finally:
+        r.close()
+
+
+def test_bad_recorder_settings_are_refused(tmp_path: Path) -> None:
+    bogus = r"\[recorder\] \(with overrides\): unknown key\(s\) 'bogus'"
+    with pytest.raises(ConfigError, match=bogus):
+        _setup("recorder.bogus=1")
+    with pytest.raises(ConfigError, match=r"'queue_capacity' = 1 is out of range"):
+        _setup("recorder.queue_capacity=1")
+    p = tmp_path / "ps.toml"
+    p.write_text("[plant_sim]\n[recorder]\nbogus_key = 1\n")
+    with pytest.raises(ConfigError, match=rf"{p} \[recorder\]: unknown key\(s\) 'bogus_key'"):
+        load_setup(p)
+    shared = tmp_path / "rec.toml"
+    shared.write_text("[recorder]\ndirectory = 'x'\nspeed = 2\n")
+    with pytest.raises(ConfigError, match=r"rec.toml \[recorder\] with .*unknown key\(s\) 'speed'"):
+        load_setup(overrides=[f'files.recorder="{shared}"'])
+    shared.write_text("[recorders]\n")
+    with pytest.raises(ConfigError, match=r"rec.toml: missing table \[recorder\]"):
+        load_setup(overrides=[f'files.recorder="{shared}"'])
+    with pytest.raises(ConfigError, match=r"\[files\]: unknown key\(s\) 'recorders'"):
+        load_setup(overrides=['files.recorders="x.toml"'])
+    # the plant's own keys replace the shared file's, overrides replace both
+    shared.write_text("[recorder]\ndirectory = 'shared'\ndefault_tag = 'run'\n")
+    s = load_setup(overrides=[f'files.recorder="{shared}"', "recorder.chunk_size=4096"])
+    assert (s.recorder.directory, s.recorder.default_tag) == ("shared", "plant")
+    assert s.recorder.chunk_size == 4096 and s.sources["recorder"] == str(shared)
+
+
+def test_real_loop_recording_has_loop_times_and_the_lost_periods(tmp_path: Path) -> None:
+    """The real loop at 100 Hz with a 45 ms stall at 0.1 s: log times are the loop's
+    deadlines on the monotonic clock, and the lost periods show in /plant/timing."""
+    setup = _setup(
+        *QUIET,
+        "loop.rate_hz=100.0",
+        "loop.timer_slack_s=0.0",
+        "loop.switch_interval_s=0.0",
+        "recorder.enabled=true",
+        f'recorder.directory="{tmp_path}"',
+    )
+    sim = PlantSimulator(setup, scenario=[Fault(0.1, FaultKind.STALL, 0.045)], codec=CODEC)
+    before = time.monotonic_ns()
+    sim.open()
+    try:
+        res = sim.run(duration_s=0.4)
+    finally:
+        sim.close()
+    assert sim.loop is not None
+    t0 = sim.loop.t0_ns
+    path = Path(sim.recorder.status().path)
+    tm = logread.load_topic(path, "/plant/timing")
+    assert t0 > before and tm["t_ns"][0] == t0
+    steps = np.diff(tm["t_ns"]) // 10_000_000
+    assert (np.diff(tm["t_ns"]) % 10_000_000 == 0).all()
+    assert int((steps - 1).sum()) == res.skipped == int(tm["skipped"].sum())
+    assert (tm["skipped"][1:] == steps - 1).all()
+    assert tm["lost_periods"][-1] == sim.lost_periods and tm["overruns"][-1] == sim.overruns
+    assert tm["update"].max() > 0.04  # the stalled cycle's update phase, one cycle later
+    assert tm["plant_state"][-1] == PlantState.DEGRADED
+    assert len(tm["t_ns"]) == sim.cycles
+    codes = [m.data["code"] for m in logread.read_info(path).faults]
+    assert codes == ["stall"]
 
 
 # -- commands over zenoh ----------------------------------------------------------------
@@ -664,11 +923,20 @@ def test_fault_commands_and_status_over_zenoh() -> None:
 # -- the command line -------------------------------------------------------------------
 
 
-def test_rig_plant_runs_a_scenario_and_reports(capsys: pytest.CaptureFixture[str]) -> None:
+def test_rig_plant_runs_a_scenario_and_reports(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     from rig.cli import main
+    from rig.cli.cmd_plant import RECORDING_LINE
 
     ch = f"cli-{uuid.uuid4().hex}"
-    scenario = CONFIG_DIR / "scenarios" / "laser-dropout.toml"
+    scenario = tmp_path / "dropout.toml"  # as config/scenarios/laser-dropout.toml, sooner
+    text = (CONFIG_DIR / "scenarios" / "laser-dropout.toml").read_text()
+    scenario.write_text(
+        text.replace("at = 2.0", "at = 0.05")
+        .replace("at = 3.0", "at = 0.1")
+        .replace("at = 4.0", "at = 0.15")
+    )
     status = main(
         [
             "plant",
@@ -682,12 +950,47 @@ def test_rig_plant_runs_a_scenario_and_reports(capsys: pytest.CaptureFixture[str
             f'bus.channel="{ch}"',
             "--set",
             "plant_sim.command.enabled=false",
+            "--set",
+            f'recorder.directory="{tmp_path}"',
         ]
     )
     out = capsys.readouterr().out
     assert status == 0
     assert "3 scheduled fault(s), no command session" in out
     assert "plant: stopped after" in out and "simulated 0." in out
+    # recording on by default, the file named at the start and in the summary
+    (path,) = tmp_path.glob("*-plant.mcap")
+    assert f"{RECORDING_LINE}{path}\n" in out
+    assert f"plant: recording stopped: {path} (" in out and " 0 dropped)" in out
+    info = logread.read_info(path)
+    assert info.complete and info.invalid == 0
+    codes = [m.data["code"] for m in info.faults]
+    assert codes.count("drop") == 3 and codes.count("drop_ended") == 3
+
+
+def test_rig_plant_no_record(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from rig.cli import main
+
+    ch = f"cli-{uuid.uuid4().hex}"
+    args = [
+        "plant",
+        "--duration",
+        "0.05",
+        "--set",
+        'bus.interface="virtual"',
+        "--set",
+        f'bus.channel="{ch}"',
+        "--set",
+        "plant_sim.command.enabled=false",
+        "--set",
+        f'recorder.directory="{tmp_path}"',
+    ]
+    assert main([*args, "--no-record"]) == 0
+    out = capsys.readouterr().out
+    assert "plant: recording off" in out and "recording to" not in out
+    assert main([*args, "--set", "recorder.enabled=false"]) == 0
+    assert "plant: recording off" in capsys.readouterr().out
+    assert list(tmp_path.iterdir()) == []
 
 
 def test_rig_plant_refuses_bad_input(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -702,3 +1005,5 @@ def test_rig_plant_refuses_bad_input(tmp_path: Path, capsys: pytest.CaptureFixtu
     assert "--duration must be > 0 s" in capsys.readouterr().err
     assert main(["plant", "--set", "plant_sim.roller.v_R=100"]) == 2
     assert "'v_R' = 100.0 m/s is out of range" in capsys.readouterr().err
+    assert main(["plant", "--set", "recorder.bogus=1"]) == 2
+    assert "[recorder] (with overrides): unknown key(s) 'bogus'" in capsys.readouterr().err

@@ -134,6 +134,7 @@ def test_two_process_closed_loop_tracks_a_2mm_step() -> None:
             "--quiet",
             "--duration",
             "60",
+            "--no-record",
             "--set",
             f'bus.channel="{channel}"',
             "--set",

@@ -13,6 +13,9 @@ from typing import Any
 NAME = "plant"
 HELP = "run the nonlinear plant model in real time on the rig's CAN protocol (simulated rig)"
 
+RECORDING_LINE = "plant: recording to "
+"""Start of the line that names the recording file (rig/demo.py looks for it)."""
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
@@ -32,8 +35,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action="append",
         default=[],
         metavar="SECTION.KEY=VALUE",
-        help="override a key of [plant_sim], [loop] or [bus] (repeatable), "
-        "e.g. plant_sim.roller.v_R=4.0",
+        help="override a key of [plant_sim], [loop], [bus], [files] or "
+        "[recorder] (repeatable), e.g. plant_sim.roller.v_R=4.0, "
+        "recorder.directory='\"/tmp/rec\"'",
+    )
+    parser.add_argument(
+        "--no-record",
+        action="store_true",
+        help="do not record (the same as --set recorder.enabled=false)",
     )
     parser.add_argument(
         "--duration",
@@ -50,7 +59,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="fault scenario: [[fault]] tables with at, fault, duration, frame",
     )
     parser.add_argument(
-        "--quiet", action="store_true", help="print only warnings and the final summary"
+        "--quiet",
+        action="store_true",
+        help="print only the recording's file, warnings and the final summary",
     )
 
 
@@ -81,6 +92,10 @@ def _report(sim: Any, last: dict[str, int], quiet: bool) -> None:
             flush=True,
         )
     last["lost"] = lost
+    rec = sim.recorder.status()
+    if rec.state == "failed" and not last["rec_failed"]:
+        print(f"warning: plant recording failed: {rec.error}", file=sys.stderr, flush=True)
+        last["rec_failed"] = 1
     if sim.stats.cycles >= 2:
         cfg = sim.setup.loop
         for w in check_warnings(sim.stats.summary(), cfg.warn_lateness_p99_s, cfg.warn_overruns):
@@ -91,7 +106,8 @@ def run(args: argparse.Namespace) -> int:
     from rig.faults import fault_key, load_scenario
     from rig.plant_sim import PlantSimulator, load_setup
 
-    setup = load_setup(args.config, args.set, args.bus)
+    overrides = [*args.set, *(["recorder.enabled=false"] if args.no_record else [])]
+    setup = load_setup(args.config, overrides, args.bus)
     if args.duration is not None and not args.duration > 0.0:
         from rig.errors import ConfigError
 
@@ -131,8 +147,19 @@ def run(args: argparse.Namespace) -> int:
                 f"{cmd}",
                 flush=True,
             )
+        rec = sim.recorder.status()
+        if rec.state == "recording":
+            print(f"{RECORDING_LINE}{rec.path}", flush=True)
+        elif sim.recorder_start_error:
+            print(
+                f"warning: plant recording not started: {sim.recorder_start_error}",
+                file=sys.stderr,
+                flush=True,
+            )
+        elif not args.quiet:
+            print("plant: recording off", flush=True)
         thread.start()
-        last = {"events": 0, "errors": 0, "lost": 0}
+        last = {"events": 0, "errors": 0, "lost": 0, "rec_failed": 0}
         shown_rt = False
         while thread.is_alive():
             thread.join(setup.sim.report_interval_s)
@@ -166,4 +193,11 @@ def run(args: argparse.Namespace) -> int:
         f"{st.asymmetric_cycles} asymmetric, {st.faults_applied} fault(s) applied{timing}",
         flush=True,
     )
+    rec = st.recorder
+    if rec.path:
+        print(
+            f"plant: recording {rec.state}: {rec.path} ({rec.written} messages, "
+            f"{rec.dropped} dropped){': ' + rec.error if rec.error else ''}",
+            flush=True,
+        )
     return 0

@@ -15,15 +15,40 @@ from __future__ import annotations
 import base64
 import dataclasses
 import json
-from collections.abc import Collection, Iterator, Mapping
+import math
+import mmap
+import re
+import struct
+import zlib
+from collections.abc import Callable, Collection, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
+from io import BytesIO
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import numpy.typing as npt
-from mcap.records import Attachment, Channel, Chunk, Footer, Message, Metadata, Schema
-from mcap.stream_reader import StreamReader, breakup_chunk
+from mcap import stream_reader as _mcap_stream
+from mcap.data_stream import ReadDataStream
+from mcap.exceptions import RecordLengthLimitExceeded, UnsupportedCompressionError
+from mcap.records import (
+    Attachment,
+    AttachmentIndex,
+    Channel,
+    Chunk,
+    ChunkIndex,
+    DataEnd,
+    Footer,
+    Header,
+    Message,
+    MessageIndex,
+    Metadata,
+    MetadataIndex,
+    Schema,
+    Statistics,
+    SummaryOffset,
+)
+from mcap.stream_reader import CRCValidationError, StreamReader, breakup_chunk
 
 from rig.errors import LogFormatError
 from rig.recorder import (
@@ -214,13 +239,13 @@ class _Scan:
         )
 
 
-def _decode(msg: Message, ch: Channel, path: Path) -> dict[str, Any]:
+def _decode(data: bytes, ch: Channel, path: Path) -> dict[str, Any]:
     if ch.message_encoding != "json":
         raise LogFormatError(
             f"{path}: topic {ch.topic!r} has encoding {ch.message_encoding!r}, not json"
         )
     try:
-        obj = json.loads(msg.data)
+        obj = json.loads(data)
     except ValueError as exc:
         raise LogFormatError(f"{path}: a message of {ch.topic!r} is not JSON: {exc}") from exc
     if not isinstance(obj, dict):
@@ -234,42 +259,117 @@ def read_info(path: str | Path) -> LogInfo:
 
 
 @dataclasses.dataclass(frozen=True)
+class TopicColumns:
+    """The messages of one topic, column by column, in file order.
+
+    t_ns: their log times [ns]. values: one array per field asked for: kind
+    ``"float"`` gives float64 (JSON null or an absent field: NaN), kind ``"bool"``
+    gives bool (``bool(value)``; null or absent: False).
+    """
+
+    t_ns: npt.NDArray[np.int64]
+    values: dict[str, npt.NDArray[Any]]
+
+
+@dataclasses.dataclass(frozen=True)
 class LogScan:
     """One pass over a recording: its info, the decoded messages of the topics asked
-    for (in file order, per topic) and the attachments' data by name."""
+    for (in file order, per topic), the columns asked for and the attachments' data by
+    name."""
 
     info: LogInfo
     messages: dict[str, list[LogMessage]]
     attachments: dict[str, bytes]
+    columns: dict[str, TopicColumns] = field(default_factory=dict)
 
 
-def scan_log(path: str | Path, topics: Collection[str] = ()) -> LogScan:
+COLUMN_KINDS = ("float", "bool")
+"""What :func:`scan_log` ``columns`` can ask for per field."""
+
+
+def scan_log(
+    path: str | Path,
+    topics: Collection[str] = (),
+    *,
+    columns: Mapping[str, Mapping[str, str]] | None = None,
+    reader: str = "fast",
+) -> LogScan:
     """Read a recording once: :func:`read_info`'s summary plus the decoded messages of
-    ``topics`` and every attachment (what replay needs, without three passes). Messages
-    of other topics are counted but not decoded. Works on killed recordings."""
+    ``topics``, the fields of ``columns`` ({topic: {field: "float" or "bool"}}, see
+    :class:`TopicColumns`) and every attachment (what replay needs, without three
+    passes). Messages of other topics are counted but not decoded. Works on killed
+    recordings.
+
+    reader: ``"fast"`` (default) walks the file's records itself (:class:`_FastScan`);
+    ``"mcap"`` uses the mcap library's StreamReader. Both return the same result; the
+    fast reader hands a file over to the library reader whenever it meets something
+    it does not reproduce byte for byte (a malformed record inside a complete part of
+    the file, a channel redefined with other contents, a message that is not JSON).
+    """
+    cols = {t: dict(f) for t, f in (columns or {}).items()}
+    for t, fields in cols.items():
+        bad = {k for k in fields.values() if k not in COLUMN_KINDS}
+        if bad:
+            raise ValueError(f"column kinds for {t!r} must be in {COLUMN_KINDS}, got {bad}")
+    if reader == "mcap":
+        return _scan_log_mcap(path, topics, cols)
+    if reader != "fast":
+        raise ValueError(f"reader must be 'fast' or 'mcap', got {reader!r}")
+    try:
+        return _scan_log_fast(path, topics, cols)
+    except _Irregular:
+        return _scan_log_mcap(path, topics, cols)
+
+
+class _Specials:
+    """Channel kinds whose messages the summary decodes: status, transitions, faults."""
+
+    def __init__(self) -> None:
+        self.kind: dict[int, str] = {}
+        self.transitions: list[LogMessage] = []
+        self.faults: list[LogMessage] = []
+        self.last_status: dict[str, Any] | None = None
+
+    def on_channel(self, info: ChannelInfo) -> None:
+        if info.schema_name in (TRANSITION_SCHEMA, FAULT_SCHEMA):
+            self.kind[info.id] = info.schema_name
+        elif info.topic == RECORDER_STATUS_TOPIC:
+            self.kind[info.id] = RECORDER_STATUS_TOPIC
+
+    def on_message(self, kind: str, topic: str, log_time: int, obj: dict[str, Any]) -> None:
+        if kind == RECORDER_STATUS_TOPIC:
+            self.last_status = obj
+        elif kind == TRANSITION_SCHEMA:
+            self.transitions.append(LogMessage(topic, log_time, obj))
+        else:
+            self.faults.append(LogMessage(topic, log_time, obj))
+
+
+def _scan_log_mcap(
+    path: str | Path, topics: Collection[str], cols: dict[str, dict[str, str]]
+) -> LogScan:
+    """scan_log with mcap's StreamReader (the reference the fast reader is tested against)."""
     scan = _Scan(path)
     want = set(topics)
     collected: dict[str, list[LogMessage]] = {t: [] for t in want}
-    wanted_ids: dict[int, list[LogMessage]] = {}
+    col_msgs: dict[str, list[LogMessage]] = {t: [] for t in cols}
+    wanted_ids: dict[int, list[list[LogMessage]]] = {}
     counts: dict[int, list[int]] = {}
-    transitions: list[LogMessage] = []
-    faults: list[LogMessage] = []
-    last_status: dict[str, Any] | None = None
-    special: dict[int, str] = {}
+    specials = _Specials()
     for rec in scan.records():
         if isinstance(rec, Channel):
-            info = scan.channel_info(rec)
-            if info.schema_name in (TRANSITION_SCHEMA, FAULT_SCHEMA):
-                special[rec.id] = info.schema_name
-            elif rec.topic == RECORDER_STATUS_TOPIC:
-                special[rec.id] = RECORDER_STATUS_TOPIC
+            specials.on_channel(scan.channel_info(rec))
+            sinks = []
             if rec.topic in want:
-                wanted_ids[rec.id] = collected[rec.topic]
+                sinks.append(collected[rec.topic])
+            if rec.topic in cols:
+                sinks.append(col_msgs[rec.topic])
+            if sinks:
+                wanted_ids[rec.id] = sinks
             continue
-        sink = wanted_ids.get(rec.channel_id)
-        if sink is not None:
-            sink.append(LogMessage(scan.channels[rec.channel_id].topic, rec.log_time,
-                                   _decode(rec, scan.channels[rec.channel_id], scan.path)))
+        for sink in wanted_ids.get(rec.channel_id, ()):
+            ch = scan.channels[rec.channel_id]
+            sink.append(LogMessage(ch.topic, rec.log_time, _decode(rec.data, ch, scan.path)))
         c = counts.get(rec.channel_id)
         if c is None:
             counts[rec.channel_id] = [1, rec.log_time, rec.log_time]
@@ -277,26 +377,40 @@ def scan_log(path: str | Path, topics: Collection[str] = ()) -> LogScan:
             c[0] += 1
             c[1] = min(c[1], rec.log_time)
             c[2] = max(c[2], rec.log_time)
-        kind = special.get(rec.channel_id)
+        kind = specials.kind.get(rec.channel_id)
         if kind is not None:
             ch = scan.channels[rec.channel_id]
-            obj = _decode(rec, ch, scan.path)
-            if kind == RECORDER_STATUS_TOPIC:
-                last_status = obj
-            elif kind == TRANSITION_SCHEMA:
-                transitions.append(LogMessage(ch.topic, rec.log_time, obj))
-            else:
-                faults.append(LogMessage(ch.topic, rec.log_time, obj))
+            specials.on_message(kind, ch.topic, rec.log_time, _decode(rec.data, ch, scan.path))
+    columns = {t: _columns_of(scan.path, t, col_msgs[t], fields) for t, fields in cols.items()}
+    return _finish(
+        scan,
+        counts,
+        specials,
+        collected,
+        columns,
+        {k: bytes(v.data) for k, v in scan.attachments.items()},
+    )
+
+
+def _finish(
+    scan: _Scan,
+    counts: Mapping[int, Sequence[int]],
+    specials: _Specials,
+    collected: dict[str, list[LogMessage]],
+    columns: dict[str, TopicColumns],
+    attachments: dict[str, bytes],
+) -> LogScan:
     channels = []
     for cid, ch in sorted(scan.channels.items()):
         info = scan.channel_info(ch)
-        c = counts.get(cid, [0, 0, 0])
+        c = counts.get(cid, (0, 0, 0))
         channels.append(dataclasses.replace(info, count=c[0], first_ns=c[1], last_ns=c[2]))
     total = sum(c[0] for c in counts.values())
     drops: int | None = None
     invalid: int | None = None
     source = ""
     summary = scan.metadata.get(SUMMARY_METADATA)
+    last_status = specials.last_status
     if summary is not None:
         drops, invalid = int(summary["dropped"]), int(summary["invalid"])
         source = "recorder summary (clean stop)"
@@ -316,11 +430,428 @@ def scan_log(path: str | Path, topics: Collection[str] = ()) -> LogScan:
         invalid=invalid,
         metadata=scan.metadata,
         attachments=tuple(scan.attachments),
-        transitions=tuple(transitions),
-        faults=tuple(faults),
+        transitions=tuple(specials.transitions),
+        faults=tuple(specials.faults),
     )
-    return LogScan(info=log_info, messages=collected,
-                   attachments={k: bytes(v.data) for k, v in scan.attachments.items()})
+    return LogScan(info=log_info, messages=collected, attachments=attachments, columns=columns)
+
+
+def _columns_of(
+    path: Path, topic: str, msgs: list[LogMessage], fields: Mapping[str, str]
+) -> TopicColumns:
+    """Columns from decoded messages: the definition the fast column decoder matches."""
+    values: dict[str, npt.NDArray[Any]] = {}
+    for f, kind in fields.items():
+        got = [m.data.get(f) for m in msgs]
+        if kind == "bool":
+            values[f] = np.asarray([bool(v) for v in got], dtype=bool)
+            continue
+        try:
+            values[f] = np.asarray(
+                [math.nan if v is None else float(v) for v in got], dtype=np.float64
+            )
+        except (TypeError, ValueError) as exc:
+            raise LogFormatError(
+                f"{path}: field {f!r} of {topic!r} is not a number: {exc}"
+            ) from exc
+    return TopicColumns(np.asarray([m.log_time_ns for m in msgs], dtype=np.int64), values)
+
+
+# ---------------------------------------------------------------------------- fast reader
+# MCAP records: opcode u8, length u64 LE, body (https://mcap.dev/spec). The fast reader
+# parses the records that carry the data (Chunk, Message) with struct and hands every
+# other record to the mcap library's own record parser, so those come out identical.
+_MAGIC = b"\x89MCAP0\r\n"
+_OP_FOOTER = 0x02
+_OP_SCHEMA = 0x03
+_OP_CHANNEL = 0x04
+_OP_MESSAGE = 0x05
+_OP_CHUNK = 0x06
+_RECORD_SIZE_LIMIT = 1 << 31  # as _Scan gives StreamReader
+_zstandard: Any = getattr(_mcap_stream, "zstandard", None)  # the modules mcap decompresses
+_lz4: Any = getattr(_mcap_stream, "lz4", None)  # with (None when not installed)
+_HEAD = struct.Struct("<BQ")
+_MSG_HEAD = struct.Struct("<BQHIQ")  # opcode, length, channel id, sequence, log time
+_CHUNK_HEAD = struct.Struct("<QQQII")  # start, end, uncompressed size, crc, len(compression)
+_U64 = struct.Struct("<Q")
+_READERS: dict[int, Callable[[ReadDataStream], Any]] = {
+    _OP_SCHEMA: Schema.read,
+    _OP_CHANNEL: Channel.read,
+    _OP_FOOTER: Footer.read,
+    0x01: Header.read,
+    0x07: MessageIndex.read,
+    0x08: ChunkIndex.read,
+    0x09: Attachment.read,
+    0x0A: AttachmentIndex.read,
+    0x0B: Statistics.read,
+    0x0C: Metadata.read,
+    0x0D: MetadataIndex.read,
+    0x0E: SummaryOffset.read,
+    0x0F: DataEnd.read,
+}
+"""The library's parser per top-level opcode (StreamReader._read_record's table)."""
+
+
+class _Irregular(Exception):
+    """Something the fast reader does not reproduce exactly: use the library reader."""
+
+
+def _parse(opcode: int, body: bytes) -> Any:
+    """One record body parsed by the library; it must use exactly ``len(body)`` bytes
+    inside a chunk and at most that at the top level (the rest is padding)."""
+    stream = ReadDataStream(BytesIO(body))
+    try:
+        rec = _READERS[opcode](stream)
+    except Exception as exc:
+        raise _Irregular(f"opcode {opcode}: {_describe(exc)}") from exc
+    if stream.count > len(body):
+        raise _Irregular(f"opcode {opcode} parses beyond its length")
+    return rec
+
+
+class _FastScan(_Scan):
+    """The same pass as :class:`_Scan`, walking the records with struct.
+
+    Messages are not turned into objects: per channel it keeps the log times, per
+    wanted channel the raw data, so channels nobody asked for cost one struct unpack
+    per message. A chunk's decompression and CRC check are the library's
+    (zstandard/lz4 and zlib.crc32, as mcap's breakup_chunk does).
+    """
+
+    def __init__(self, path: str | Path, want: Collection[str]) -> None:
+        super().__init__(path)
+        self.want = set(want)
+        self.specials = _Specials()
+        self.times: dict[int, list[int]] = {}
+        # per wanted topic: the log times and the data of its messages, in file order
+        self.sinks: dict[str, tuple[list[int], list[bytes]]] = {t: ([], []) for t in self.want}
+        self._sink_of: dict[int, tuple[list[int], list[bytes]]] = {}
+        self.special_msgs: list[tuple[int, int, bytes]] = []
+
+    def run(self) -> None:
+        try:
+            fh = self.path.open("rb")
+        except OSError as exc:
+            raise LogFormatError(f"{self.path}: cannot open: {exc}") from exc
+        with fh:
+            if fh.read(8) != _MAGIC:
+                raise LogFormatError(f"{self.path}: not an MCAP file")
+            with mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ) as data:
+                self._walk(data)
+
+    def _walk(self, data: mmap.mmap) -> None:
+        n = len(data)
+        pos = 8
+        while True:
+            if pos + 9 > n:
+                self._torn(n, f"{n - pos} B left for a record header at byte {pos}")
+                return
+            op, ln = _HEAD.unpack_from(data, pos)
+            if ln > _RECORD_SIZE_LIMIT:
+                self._torn(
+                    pos + 9, _describe(RecordLengthLimitExceeded(op, ln, _RECORD_SIZE_LIMIT))
+                )
+                return
+            body_at = pos + 9
+            end = body_at + ln
+            if end > n:
+                self._torn(n, f"a record of {ln} B at byte {pos}, {n - body_at} B left")
+                return
+            if op == _OP_CHUNK:
+                if not self._chunk(data, body_at, ln):
+                    return
+            elif op == _OP_MESSAGE:
+                if ln < 22:
+                    raise _Irregular("short message record")
+                cid, _seq, lt = struct.unpack_from("<HIQ", data, body_at)
+                self._messages([(cid, lt, data[body_at + 22 : end])])
+            elif op in _READERS:
+                rec = _parse(op, data[body_at:end])
+                if op == _OP_FOOTER:
+                    self.complete = True
+                    if data[end : end + 8] != _MAGIC:
+                        self.complete = False
+                        self._torn(min(n, end + 8), "no closing magic after the footer")
+                    return
+                self._record(rec)
+            pos = end
+
+    def _torn(self, at: int, what: str) -> None:
+        self.complete = False
+        self.truncated_reason = f"file ends inside a record at byte {at} ({what})"
+
+    def _record(self, rec: Any) -> None:
+        if isinstance(rec, Schema):
+            old_schema = self.schemas.get(rec.id)
+            if old_schema is not None and old_schema != rec:
+                raise _Irregular("schema redefined")
+            self.schemas[rec.id] = rec
+        elif isinstance(rec, Channel):
+            old = self.channels.get(rec.id)
+            if old is not None:
+                if old != rec:
+                    raise _Irregular("channel redefined")
+                return
+            self.channels[rec.id] = rec
+            self.specials.on_channel(self.channel_info(rec))
+            if rec.topic in self.want:
+                self._sink_of[rec.id] = self.sinks[rec.topic]
+        elif isinstance(rec, Metadata):
+            self.metadata[rec.name] = dict(rec.metadata)
+        elif isinstance(rec, Attachment):
+            self.attachments[rec.name] = rec
+
+    def _chunk(self, data: mmap.mmap, at: int, ln: int) -> bool:
+        """Decompress, check and walk one chunk; False when reading ends here."""
+        if ln < 40:
+            raise _Irregular("short chunk record")
+        _start, _end, usize, crc, clen = _CHUNK_HEAD.unpack_from(data, at)
+        c_at = at + 32
+        if c_at + clen + 8 > at + ln:
+            raise _Irregular("chunk header beyond its record")
+        try:
+            compression = str(data[c_at : c_at + clen], "utf-8")
+        except UnicodeDecodeError as exc:
+            raise _Irregular("chunk compression name") from exc
+        (dlen,) = _U64.unpack_from(data, c_at + clen)
+        d_at = c_at + clen + 8
+        if d_at + dlen > at + ln:
+            raise _Irregular("chunk data beyond its record")
+        packed = data[d_at : d_at + dlen]
+        try:  # as mcap.stream_reader.get_chunk_data_stream
+            if compression == "zstd":
+                if _zstandard is None:
+                    raise UnsupportedCompressionError("zstandard")
+                raw: bytes = _zstandard.decompress(packed, usize)
+            elif compression == "lz4":
+                if _lz4 is None:
+                    raise UnsupportedCompressionError("lz4")
+                raw = _lz4.decompress(packed)
+            else:
+                raw = packed
+            if crc != 0:
+                actual = zlib.crc32(raw)
+                if actual != crc:
+                    raise CRCValidationError(
+                        expected=crc,
+                        actual=actual,
+                        record=Chunk(
+                            compression=compression,
+                            data=packed,
+                            message_end_time=_end,
+                            message_start_time=_start,
+                            uncompressed_crc=crc,
+                            uncompressed_size=usize,
+                        ),
+                    )
+        except Exception as exc:  # cut-off chunk: decompression or CRC fails
+            self.truncated_reason = f"last chunk is incomplete ({_describe(exc)})"
+            return False
+        self._chunk_records(raw)
+        return True
+
+    def _chunk_records(self, raw: bytes) -> None:
+        """The records of one decompressed chunk (mcap's breakup_chunk, inlined)."""
+        m = len(raw)
+        q = 0
+        unpack = _MSG_HEAD.unpack_from
+        times = self.times
+        sink_of = self._sink_of
+        special = self.specials.kind
+        special_msgs = self.special_msgs
+        last = m - _MSG_HEAD.size
+        while q < m:
+            if q <= last:
+                op, ln, cid, _seq, lt = unpack(raw, q)
+            elif q + 9 <= m:
+                op, ln = _HEAD.unpack_from(raw, q)
+            else:
+                raise _Irregular("torn record header inside a chunk")
+            end = q + 9 + ln
+            if end > m:
+                raise _Irregular("record beyond its chunk")
+            if op == _OP_MESSAGE:
+                if ln < 22:
+                    raise _Irregular("short message record")
+                tl = times.get(cid)
+                if tl is None:
+                    times[cid] = [lt]
+                else:
+                    tl.append(lt)
+                sink = sink_of.get(cid)
+                if sink is not None:
+                    sink[0].append(lt)
+                    sink[1].append(raw[q + 31 : end])
+                if cid in special:
+                    special_msgs.append((cid, lt, raw[q + 31 : end]))
+            elif op in (_OP_SCHEMA, _OP_CHANNEL):
+                body = raw[q + 9 : end]
+                rec = _parse(op, body)
+                stream_len = len(body)
+                if op == _OP_CHANNEL and _channel_size(rec) != stream_len:
+                    raise _Irregular("channel record length")
+                if op == _OP_SCHEMA and _schema_size(rec) != stream_len:
+                    raise _Irregular("schema record length")
+                self._record(rec)
+            q = end
+
+    def _messages(self, msgs: list[tuple[int, int, bytes]]) -> None:
+        """Messages outside chunks (the slow way; writers put them in chunks)."""
+        for cid, lt, payload in msgs:
+            self.times.setdefault(cid, []).append(lt)
+            sink = self._sink_of.get(cid)
+            if sink is not None:
+                sink[0].append(lt)
+                sink[1].append(payload)
+            if cid in self.specials.kind:
+                self.special_msgs.append((cid, lt, payload))
+
+
+def _str_size(text: str) -> int:
+    return 4 + len(text.encode())
+
+
+def _channel_size(ch: Any) -> int:
+    return (
+        4
+        + _str_size(ch.topic)
+        + _str_size(ch.message_encoding)
+        + 4
+        + sum(_str_size(k) + _str_size(v) for k, v in ch.metadata.items())
+    )
+
+
+def _schema_size(s: Any) -> int:
+    return 2 + _str_size(s.name) + _str_size(s.encoding) + 4 + len(s.data)
+
+
+def _scan_log_fast(
+    path: str | Path, topics: Collection[str], cols: dict[str, dict[str, str]]
+) -> LogScan:
+    want = set(topics) | set(cols)
+    scan = _FastScan(path, want)
+    scan.run()  # raises LogFormatError: cannot open, not MCAP
+    if not scan.complete and not scan.truncated_reason:
+        scan.truncated_reason = "file has no footer"
+    try:
+        return _decode_fast(scan, topics, cols)
+    except LogFormatError as exc:  # the library reader raises it, for the first in file order
+        raise _Irregular(str(exc)) from exc
+
+
+def _decode_fast(
+    scan: _FastScan, topics: Collection[str], cols: dict[str, dict[str, str]]
+) -> LogScan:
+    for cid, lt, payload in scan.special_msgs:
+        ch = scan.channels[cid]
+        scan.specials.on_message(
+            scan.specials.kind[cid], ch.topic, lt, _decode(payload, ch, scan.path)
+        )
+    encoding = {ch.topic: ch.message_encoding for ch in scan.channels.values()}
+    collected: dict[str, list[LogMessage]] = {}
+    for t in set(topics):
+        lts, datas = scan.sinks[t]
+        ch = _channel_of(scan, t)
+        collected[t] = [
+            LogMessage(t, lt, _decode(d, ch, scan.path)) for lt, d in zip(lts, datas, strict=True)
+        ]
+    columns: dict[str, TopicColumns] = {}
+    for t, fields in cols.items():
+        lts, datas = scan.sinks[t]
+        got = None
+        if encoding.get(t) == "json":
+            ch = _channel_of(scan, t)
+            got = _fast_columns(datas, scan.channel_info(ch).fields, fields)
+        if got is None:  # not the recorder's compact layout: decode message by message
+            ch = _channel_of(scan, t)
+            msgs = [
+                LogMessage(t, lt, _decode(d, ch, scan.path))
+                for lt, d in zip(lts, datas, strict=True)
+            ]
+            columns[t] = _columns_of(scan.path, t, msgs, fields)
+        else:
+            columns[t] = TopicColumns(np.asarray(lts, dtype=np.int64), got)
+    counts = {cid: (len(tl), min(tl), max(tl)) for cid, tl in scan.times.items()}
+    return _finish(
+        scan,
+        counts,
+        scan.specials,
+        collected,
+        columns,
+        {k: bytes(v.data) for k, v in scan.attachments.items()},
+    )
+
+
+def _channel_of(scan: _Scan, topic: str) -> Any:
+    """The first channel of ``topic`` (for the encoding check of its messages)."""
+    for _cid, ch in sorted(scan.channels.items()):
+        if ch.topic == topic:
+            return ch
+    return None  # no channel: no message either
+
+
+# A JSON value as the recorder writes it: a number (JSON grammar; no "-0", whose
+# json value is the int 0; integer parts of at most 640 digits, Python's smallest
+# int_max_str_digits), null, true, false, or a plain ASCII string without escapes.
+_NUM = rb"(?:-?[1-9][0-9]{0,639}+|-?0(?=[.eE])|0)(?:\.[0-9]++)?+(?:[eE][+-]?+[0-9]++)?+"
+_VALUE = rb"(?>" + _NUM + rb"|null|true|false|\"[\x20\x21\x23-\x5b\x5d-\x7e]*+\")"
+_FLOAT_TOKEN = rb"(" + _NUM + rb"|null)"
+_BOOL_TOKEN = rb"(true|false|null)"
+_PLAIN_KEY = re.compile(r"[A-Za-z0-9_.\-/ ]+")
+_BOOL = {b"true": True, b"false": False, b"null": False}
+_column_patterns: dict[tuple[tuple[str, ...], tuple[tuple[str, str], ...]], Any] = {}
+
+
+def _fast_columns(
+    datas: list[bytes], layout: Sequence[str], fields: Mapping[str, str]
+) -> dict[str, npt.NDArray[Any]] | None:
+    """The fields of messages written as the recorder writes them, without json.
+
+    Every message must be exactly ``{"k1":v1,"k2":v2,...}`` with the keys of ``layout``
+    in that order and no white space (rig/recorder.py's compact encoder); the values
+    of the fields asked for must be numbers or null (kind float) or true, false or
+    null (kind bool). Such a message is valid JSON whose object has these values, so
+    the columns equal :func:`_columns_of` on the json-decoded messages: a number's
+    float() is the float() of its json value. None when any message is different.
+    """
+    if not datas or len(set(layout)) != len(layout) or not all(f in layout for f in fields):
+        return (
+            None
+            if datas
+            else {
+                f: np.zeros(0, dtype=bool if k == "bool" else np.float64) for f, k in fields.items()
+            }
+        )
+    if not all(_PLAIN_KEY.fullmatch(k) for k in layout):
+        return None
+    key = (tuple(layout), tuple(fields.items()))
+    pattern = _column_patterns.get(key)
+    if pattern is None:
+        parts = []
+        for i, k in enumerate(layout):
+            lead = (b"\\{" if i == 0 else b",") + re.escape(f'"{k}":'.encode())
+            kind = fields.get(k)
+            parts.append(
+                lead + (_VALUE if kind is None else _BOOL_TOKEN if kind == "bool" else _FLOAT_TOKEN)
+            )
+        pattern = re.compile(rb"^" + b"".join(parts) + rb"\}$", re.MULTILINE)
+        _column_patterns[key] = pattern
+    blob = b"\n".join(datas)
+    if blob.count(b"\n") != len(datas) - 1:
+        return None  # a message with a newline: lines would not be messages
+    rows = pattern.findall(blob)
+    if len(rows) != len(datas):  # at most one match per line, so every line matched
+        return None
+    asked = [k for k in layout if k in fields]
+    tokens = [list(c) for c in zip(*rows, strict=True)] if len(asked) > 1 else [rows]
+    out: dict[str, npt.NDArray[Any]] = {}
+    for k, col in zip(asked, tokens, strict=True):
+        if fields[k] == "bool":
+            out[k] = np.asarray([_BOOL[t] for t in col], dtype=bool)
+        else:
+            text = b",".join(col).replace(b"null", b"nan")
+            out[k] = np.asarray(list(map(float, text.split(b","))), dtype=np.float64)
+    return out
 
 
 def iter_messages(path: str | Path, topic: str | None = None) -> Iterator[LogMessage]:
@@ -337,7 +868,7 @@ def iter_messages(path: str | Path, topic: str | None = None) -> Iterator[LogMes
         ch = scan.channels.get(rec.channel_id)
         if ch is None or (topic is not None and ch.topic != topic):
             continue
-        yield LogMessage(ch.topic, rec.log_time, _decode(rec, ch, scan.path))
+        yield LogMessage(ch.topic, rec.log_time, _decode(rec.data, ch, scan.path))
     if not seen:
         raise LogFormatError(
             f"{scan.path}: no topic {topic!r}; topics are "
@@ -363,7 +894,7 @@ def iter_frames(path: str | Path, topic: str | None = None) -> Iterator[CanFrame
         if rec.channel_id not in frame_ids:
             continue
         ch = scan.channels[rec.channel_id]
-        obj = _decode(rec, ch, scan.path)
+        obj = _decode(rec.data, ch, scan.path)
         try:
             yield CanFrameRecord(
                 topic=ch.topic,
@@ -407,7 +938,7 @@ def load_topic(path: str | Path, topic: str) -> dict[str, npt.NDArray[Any]]:
         if rec.channel_id != cid:
             continue
         assert fields is not None
-        obj = _decode(rec, scan.channels[rec.channel_id], scan.path)
+        obj = _decode(rec.data, scan.channels[rec.channel_id], scan.path)
         times.append(rec.log_time)
         for f in fields:
             columns[f].append(obj.get(f))

@@ -82,10 +82,23 @@ REQUIRED: dict[str, tuple[str, ...]] = {
     TOPIC_REFERENCE: ("y_ref_f", "y_ref_r"),
     TOPIC_STATE: ("controller_active",),
     TOPIC_TORQUE: ("tau_f", "tau_r", "torque_limit"),
-    TOPIC_CASCADE: ("integrator_f", "derivative_f", "valid_f",
-                    "integrator_r", "derivative_r", "valid_r"),
+    TOPIC_CASCADE: (
+        "integrator_f",
+        "derivative_f",
+        "valid_f",
+        "integrator_r",
+        "derivative_r",
+        "valid_r",
+    ),
 }
 """Channel -> the fields replay needs."""
+
+_FLAGS = ("controller_active", "valid_f", "valid_r")
+COLUMNS: dict[str, dict[str, str]] = {
+    t: {f: "bool" if f in _FLAGS else "float" for f in names} for t, names in REQUIRED.items()
+}
+"""What :func:`load_replay_log` asks rig.logread.scan_log for: flags as bool, the rest as
+float64 (JSON null: NaN)."""
 
 Array = npt.NDArray[np.float64]
 
@@ -160,7 +173,8 @@ def load_replay_log(path: str | Path) -> ReplayLog:
     Raises :class:`LogFormatError` naming the missing channel(s), field or attachment.
     """
     p = Path(path)
-    scan = logread.scan_log(p, REQUIRED)  # one pass: info, the needed topics, attachments
+    # one pass: info, the needed fields column by column, attachments
+    scan = logread.scan_log(p, columns=COLUMNS)
     info = scan.info
     topics = {c.topic: c for c in info.channels}
     missing = [t for t in REQUIRED if t not in topics]
@@ -191,29 +205,18 @@ def load_replay_log(path: str | Path) -> ReplayLog:
         raise LogFormatError(f"{p}: attachment config.json is not a JSON object")
     params = params_from_log_config(config, str(p))
 
-    columns: dict[str, dict[str, list[Any]]] = {t: {"t_ns": []} for t in REQUIRED}
-    for t, names in REQUIRED.items():
-        for f in names:
-            columns[t][f] = []
-    for topic, msgs in scan.messages.items():
-        cols = columns[topic]
-        for m in msgs:
-            cols["t_ns"].append(m.log_time_ns)
-            data = m.data
-            for f, lst in cols.items():
-                if f != "t_ns":
-                    lst.append(data.get(f))
-    return _join(p, columns, params, config, info.drops)
+    return _join(p, scan.columns, params, config, info.drops)
 
 
-def _floats(values: list[Any]) -> Array:
-    return np.asarray([math.nan if v is None else float(v) for v in values], dtype=np.float64)
-
-
-def _join(path: Path, columns: dict[str, dict[str, list[Any]]], params: ControllerParams,
-          config: dict[str, Any], dropped: int | None) -> ReplayLog:
+def _join(
+    path: Path,
+    columns: dict[str, logread.TopicColumns],
+    params: ControllerParams,
+    config: dict[str, Any],
+    dropped: int | None,
+) -> ReplayLog:
     """One row per log time present in every channel; mark gaps."""
-    times = {t: np.asarray(c["t_ns"], dtype=np.int64) for t, c in columns.items()}
+    times = {t: columns[t].t_ns for t in REQUIRED}
     for topic, tt in times.items():
         if tt.size > 1 and np.any(np.diff(tt) <= 0):
             raise LogFormatError(
@@ -230,36 +233,32 @@ def _join(path: Path, columns: dict[str, dict[str, list[Any]]], params: Controll
     pos = np.searchsorted(union, common)
     gap = np.zeros(common.size, dtype=bool)
     gap[1:] = np.diff(pos) > 1
-    picked: dict[str, npt.NDArray[np.int64]] = {
+    picked: dict[str, npt.NDArray[np.intp]] = {
         t: np.searchsorted(tt, common) for t, tt in times.items()
     }
 
-    def col(topic: str, name: str) -> list[Any]:
-        values = columns[topic][name]
-        return [values[i] for i in picked[topic]]
-
-    def flags(topic: str, name: str) -> npt.NDArray[np.bool_]:
-        return np.asarray([bool(v) for v in col(topic, name)], dtype=bool)
+    def col(topic: str, name: str) -> npt.NDArray[Any]:
+        return columns[topic].values[name][picked[topic]]
 
     return ReplayLog(
         path=str(path),
         t_ns=common,
-        y_f=_floats(col(TOPIC_LASER, "y_f")),
-        psi_f=_floats(col(TOPIC_LASER, "psi_f")),
-        y_r=_floats(col(TOPIC_LASER, "y_r")),
-        psi_r=_floats(col(TOPIC_LASER, "psi_r")),
-        y_ref_f=_floats(col(TOPIC_REFERENCE, "y_ref_f")),
-        y_ref_r=_floats(col(TOPIC_REFERENCE, "y_ref_r")),
-        torque_limit=_floats(col(TOPIC_TORQUE, "torque_limit")),
-        enabled=flags(TOPIC_STATE, "controller_active"),
-        tau_f=_floats(col(TOPIC_TORQUE, "tau_f")),
-        tau_r=_floats(col(TOPIC_TORQUE, "tau_r")),
-        integrator_f=_floats(col(TOPIC_CASCADE, "integrator_f")),
-        derivative_f=_floats(col(TOPIC_CASCADE, "derivative_f")),
-        valid_f=flags(TOPIC_CASCADE, "valid_f"),
-        integrator_r=_floats(col(TOPIC_CASCADE, "integrator_r")),
-        derivative_r=_floats(col(TOPIC_CASCADE, "derivative_r")),
-        valid_r=flags(TOPIC_CASCADE, "valid_r"),
+        y_f=col(TOPIC_LASER, "y_f"),
+        psi_f=col(TOPIC_LASER, "psi_f"),
+        y_r=col(TOPIC_LASER, "y_r"),
+        psi_r=col(TOPIC_LASER, "psi_r"),
+        y_ref_f=col(TOPIC_REFERENCE, "y_ref_f"),
+        y_ref_r=col(TOPIC_REFERENCE, "y_ref_r"),
+        torque_limit=col(TOPIC_TORQUE, "torque_limit"),
+        enabled=col(TOPIC_STATE, "controller_active"),
+        tau_f=col(TOPIC_TORQUE, "tau_f"),
+        tau_r=col(TOPIC_TORQUE, "tau_r"),
+        integrator_f=col(TOPIC_CASCADE, "integrator_f"),
+        derivative_f=col(TOPIC_CASCADE, "derivative_f"),
+        valid_f=col(TOPIC_CASCADE, "valid_f"),
+        integrator_r=col(TOPIC_CASCADE, "integrator_r"),
+        derivative_r=col(TOPIC_CASCADE, "derivative_r"),
+        valid_r=col(TOPIC_CASCADE, "valid_r"),
         gap_before=gap,
         params=params,
         config=config,
@@ -315,8 +314,7 @@ class ReplayResult:
     @property
     def first_diverging(self) -> int | None:
         """Row of the first cycle where either bridge differs (None if none)."""
-        rows = [r for r in (self.front.first_diverging, self.rear.first_diverging)
-                if r is not None]
+        rows = [r for r in (self.front.first_diverging, self.rear.first_diverging) if r is not None]
         return min(rows) if rows else None
 
     @property
@@ -326,9 +324,13 @@ class ReplayResult:
     def summary(self) -> str:
         """One line: compared cycles, start, max abs / RMS per bridge, first divergence."""
         k = self.first_diverging
-        where = "none" if k is None else (
-            f"cycle {k} (t = {self.time_s(k):.6f} s: logged tau_f {self.log.tau_f[k]!r} "
-            f"tau_r {self.log.tau_r[k]!r}, replayed {self.tau_f[k]!r} {self.tau_r[k]!r})"
+        where = (
+            "none"
+            if k is None
+            else (
+                f"cycle {k} (t = {self.time_s(k):.6f} s: logged tau_f {self.log.tau_f[k]!r} "
+                f"tau_r {self.log.tau_r[k]!r}, replayed {self.tau_f[k]!r} {self.tau_r[k]!r})"
+            )
         )
         return (
             f"{self.n_compared} of {self.log.cycles} cycles compared (start: {self.start}"
@@ -343,6 +345,7 @@ class ReplayResult:
 
     def as_dict(self) -> dict[str, Any]:
         """A JSON-able report (no per-cycle arrays)."""
+
         def bridge(b: BridgeDiff) -> dict[str, Any]:
             return dataclasses.asdict(b)
 
@@ -356,12 +359,16 @@ class ReplayResult:
             "segments": [list(s) for s in self.segments],
             "exact": self.exact,
             "first_diverging_cycle": self.first_diverging,
-            "first_diverging_t_s": (None if self.first_diverging is None
-                                    else self.time_s(self.first_diverging)),
+            "first_diverging_t_s": (
+                None if self.first_diverging is None else self.time_s(self.first_diverging)
+            ),
             "tau_f": bridge(self.front),
             "tau_r": bridge(self.rear),
-            "params": {f.name: getattr(self.params, f.name)
-                       for f in dataclasses.fields(self.params) if f.init},
+            "params": {
+                f.name: getattr(self.params, f.name)
+                for f in dataclasses.fields(self.params)
+                if f.init
+            },
             "recorder_dropped": self.log.dropped,
             "replay_wall_s": self.wall_s,
         }
@@ -384,43 +391,67 @@ def reconstruct_state(log: ReplayLog, j: int) -> CascadeState:
     """The controller state after row ``j`` (both bridges valid there) and before row
     j+1, from the logged internals (module docstring); needs row j+1."""
     en = bool(log.enabled[j])
-    front = BridgeState(float(log.integrator_f[j + 1]), float(log.psi_f[j]),
-                        float(log.derivative_f[j]), en, True)
-    rear = BridgeState(float(log.integrator_r[j + 1]), float(log.psi_r[j]),
-                       float(log.derivative_r[j]), en, True)
+    front = BridgeState(
+        float(log.integrator_f[j + 1]), float(log.psi_f[j]), float(log.derivative_f[j]), en, True
+    )
+    rear = BridgeState(
+        float(log.integrator_r[j + 1]), float(log.psi_r[j]), float(log.derivative_r[j]), en, True
+    )
     return CascadeState(front, rear)
 
 
-def _starts_at_reset(log: ReplayLog, end: int) -> bool:
-    """True if replaying rows 0..end-1 from the reset state with the log's parameters
-    reproduces the logged torques and internals exactly."""
+def _starts_at_reset(
+    log: ReplayLog, end: int, tau_f: list[float] | None = None, tau_r: list[float] | None = None
+) -> CascadeState | None:
+    """The state after replaying rows 0..end-1 from the reset state with the log's
+    parameters if that reproduces the logged torques and internals exactly, else None.
+    The replayed torques are written to ``tau_f``/``tau_r`` when given (they are what
+    :func:`_run` would compute for these rows with the log's parameters)."""
     p = log.params
     s = RESET_STATE
     for k in range(end):
         s, out = step(
-            p, s,
-            LaserMeasurement(float(log.y_f[k]), float(log.psi_f[k]),
-                             float(log.y_r[k]), float(log.psi_r[k])),
+            p,
+            s,
+            LaserMeasurement(
+                float(log.y_f[k]), float(log.psi_f[k]), float(log.y_r[k]), float(log.psi_r[k])
+            ),
             LateralReference(float(log.y_ref_f[k]), float(log.y_ref_r[k])),
-            float(log.torque_limit[k]), bool(log.enabled[k]),
+            float(log.torque_limit[k]),
+            bool(log.enabled[k]),
         )
         f, r = out.front, out.rear
-        if not (f.tau == log.tau_f[k] and r.tau == log.tau_r[k]
-                and f.valid == log.valid_f[k] and r.valid == log.valid_r[k]
-                and _same(f.integrator, log.integrator_f[k])
-                and _same(r.integrator, log.integrator_r[k])
-                and _same(f.derivative, log.derivative_f[k])
-                and _same(r.derivative, log.derivative_r[k])):
-            return False
-    return True
+        if not (
+            f.tau == log.tau_f[k]
+            and r.tau == log.tau_r[k]
+            and f.valid == log.valid_f[k]
+            and r.valid == log.valid_r[k]
+            and _same(f.integrator, log.integrator_f[k])
+            and _same(r.integrator, log.integrator_r[k])
+            and _same(f.derivative, log.derivative_f[k])
+            and _same(r.derivative, log.derivative_r[k])
+        ):
+            return None
+        if tau_f is not None and tau_r is not None:
+            cmd = out.command
+            tau_f[k] = cmd.tau_f
+            tau_r[k] = cmd.tau_r
+    return s
 
 
 def _same(a: float, b: float) -> bool:
     return a == b or (a != a and b != b)
 
 
-def _run(p: ControllerParams, s: CascadeState, log: ReplayLog, first: int, end: int,
-         tau_f: list[float], tau_r: list[float]) -> None:
+def _run(
+    p: ControllerParams,
+    s: CascadeState,
+    log: ReplayLog,
+    first: int,
+    end: int,
+    tau_f: list[float],
+    tau_r: list[float],
+) -> None:
     """Step the controller over rows first..end-1, writing the torques in place."""
     y_f = log.y_f.tolist()
     psi_f = log.psi_f.tolist()
@@ -430,9 +461,11 @@ def _run(p: ControllerParams, s: CascadeState, log: ReplayLog, first: int, end: 
     ref_r = log.y_ref_r.tolist()
     lim = log.torque_limit.tolist()
     en = log.enabled.tolist()
+    meas, ref, stp = LaserMeasurement, LateralReference, step
     for k in range(first, end):
-        s, out = step(p, s, LaserMeasurement(y_f[k], psi_f[k], y_r[k], psi_r[k]),
-                      LateralReference(ref_f[k], ref_r[k]), lim[k], en[k])
+        s, out = stp(
+            p, s, meas(y_f[k], psi_f[k], y_r[k], psi_r[k]), ref(ref_f[k], ref_r[k]), lim[k], en[k]
+        )
         cmd = out.command
         tau_f[k] = cmd.tau_f
         tau_r[k] = cmd.tau_r
@@ -467,19 +500,27 @@ def replay(log: ReplayLog, params: ControllerParams | None = None) -> ReplayResu
     t0 = time.perf_counter()
     for i, (first, end) in enumerate(_segments(log)):
         j = _first_valid(log, first, end)
-        if i == 0 and _starts_at_reset(log, end if j is None else j + 1):
-            state, begin = RESET_STATE, 0
+        seeded = None
+        own = p == log.params
+        upto = end if j is None else j + 1
+        if i == 0:
+            # With the log's own parameters the check's replayed rows are kept, not re-run.
+            seeded = _starts_at_reset(log, upto, tau_f if own else None, tau_r if own else None)
+        if seeded is not None:
+            state, begin = (seeded, upto) if own else (RESET_STATE, 0)
+            row = 0
             start = "reset"
         elif j is not None and j + 1 < end:
             state, begin = reconstruct_state(log, j), j + 1
+            row = begin
             start = start or "reconstructed"
         else:
             continue
         _run(p, state, log, begin, end, tau_f, tau_r)
-        compared[begin:end] = True
-        done.append((begin, end))
+        compared[row:end] = True
+        done.append((row, end))
         if start_row < 0:
-            start_row = begin
+            start_row = row
     wall = time.perf_counter() - t0
     if not done:
         raise LogFormatError(
@@ -489,9 +530,16 @@ def replay(log: ReplayLog, params: ControllerParams | None = None) -> ReplayResu
     got_f = np.asarray(tau_f, dtype=np.float64)
     got_r = np.asarray(tau_r, dtype=np.float64)
     return ReplayResult(
-        log=log, params=p, tau_f=got_f, tau_r=got_r, compared=compared, start=start,
-        start_row=start_row, segments=tuple(done),
-        front=_diff(got_f, log.tau_f, compared), rear=_diff(got_r, log.tau_r, compared),
+        log=log,
+        params=p,
+        tau_f=got_f,
+        tau_r=got_r,
+        compared=compared,
+        start=start,
+        start_row=start_row,
+        segments=tuple(done),
+        front=_diff(got_f, log.tau_f, compared),
+        rear=_diff(got_r, log.tau_r, compared),
         wall_s=wall,
     )
 
@@ -513,8 +561,10 @@ def plot_torques(results: Sequence[tuple[str, ReplayResult]], path: str | Path) 
     log = results[0][1].log
     t = (log.t_ns - log.t_ns[0]) * 1e-9
     fig, axes = plt.subplots(2, 1, sharex=True, figsize=(9, 6))
-    for ax, name, logged, attr in ((axes[0], "tau_f", log.tau_f, "tau_f"),
-                                   (axes[1], "tau_r", log.tau_r, "tau_r")):
+    for ax, name, logged, attr in (
+        (axes[0], "tau_f", log.tau_f, "tau_f"),
+        (axes[1], "tau_r", log.tau_r, "tau_r"),
+    ):
         ax.plot(t, logged, color="k", lw=1.5, label="logged")
         for label, res in results:
             ax.plot(t, getattr(res, attr), lw=1.0, ls="--", label=label)
@@ -561,11 +611,15 @@ def recorded_frames(path: str | Path, direction: str = "both") -> list[logread.C
     (file order within one log time)."""
     if direction not in ("rx", "tx", "both"):
         raise ConfigError(f"direction must be rx, tx or both, got {direction!r}")
-    frames = [f for f in logread.iter_frames(path)
-              if direction == "both" or f.direction == direction]
+    frames = [
+        f for f in logread.iter_frames(path) if direction == "both" or f.direction == direction
+    ]
     if not frames:
-        raise LogFormatError(f"{path}: no {direction} CAN frames to play"
-                             if direction != "both" else f"{path}: no CAN frames to play")
+        raise LogFormatError(
+            f"{path}: no {direction} CAN frames to play"
+            if direction != "both"
+            else f"{path}: no CAN frames to play"
+        )
     frames.sort(key=lambda f: f.t_ns)  # stable: file order within one log time
     return frames
 
@@ -613,9 +667,7 @@ def play_frames(
         except can.CanError as exc:
             from rig.errors import OperationError
 
-            raise OperationError(f"sending frame {sent} (id 0x{f.can_id:X}) failed: {exc}") \
-                from exc
+            raise OperationError(f"sending frame {sent} (id 0x{f.can_id:X}) failed: {exc}") from exc
         sent += 1
         last_log = f.t_ns
-    return PlayResult(sent, (last_log - t0_log) * 1e-9 if sent else 0.0, clock() - start,
-                      max_late)
+    return PlayResult(sent, (last_log - t0_log) * 1e-9 if sent else 0.0, clock() - start, max_late)

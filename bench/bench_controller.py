@@ -26,8 +26,10 @@ def main(argv: list[str] | None = None) -> int:
     p = load_controller_params()
     # A measurement sequence that keeps the controller in its normal, partly saturated,
     # regime: a 2 mm step on a bridge that is still near the centre.
-    meas = [LaserMeasurement(1e-4 * (k % 7), 1e-5 * (k % 5), -1e-4 * (k % 3), 2e-5)
-            for k in range(args.per_batch)]
+    meas = [
+        LaserMeasurement(1e-4 * (k % 7), 1e-5 * (k % 5), -1e-4 * (k % 3), 2e-5)
+        for k in range(args.per_batch)
+    ]
     ref = LateralReference(0.002, 0.002)
     s = RESET_STATE
     s, _ = step(p, s, meas[0], ref, p.tau_max, True)
@@ -45,9 +47,11 @@ def main(argv: list[str] | None = None) -> int:
     per_step.sort()
     med = statistics.median(per_step)
     p90 = per_step[int(0.9 * (len(per_step) - 1))]
-    sys.stdout.write(f"controller step, both bridges: median {med:.2f} us, p90 {p90:.2f} us "
-                     f"({args.batches} batches x {args.per_batch} steps, "
-                     f"Python {sys.version.split()[0]})\n")
+    sys.stdout.write(
+        f"controller step, both bridges: median {med:.2f} us, p90 {p90:.2f} us "
+        f"({args.batches} batches x {args.per_batch} steps, "
+        f"Python {sys.version.split()[0]})\n"
+    )
     return 0
 
 

@@ -112,8 +112,17 @@ class ControllerParams:
 
     def replace(self, **changes: float | bool) -> ControllerParams:
         """A copy with some of the configured fields changed (derived ones recomputed)."""
-        names = ("Kp_y", "Ki_y", "Kp_psi", "Kd_psi", "T_f", "psi_ref_max", "tau_max",
-                 "f_s", "anti_windup")
+        names = (
+            "Kp_y",
+            "Ki_y",
+            "Kp_psi",
+            "Kd_psi",
+            "T_f",
+            "psi_ref_max",
+            "tau_max",
+            "f_s",
+            "anti_windup",
+        )
         unknown = set(changes) - set(names)
         if unknown:
             raise TypeError(f"unknown controller parameter(s): {', '.join(sorted(unknown))}")
@@ -138,8 +147,9 @@ def params_from_document(doc: dict[str, object], where: str) -> ControllerParams
 
     unknown = sorted(set(doc) - {"controller"})
     if unknown:
-        raise ConfigError(f"{where}: unknown table(s) {', '.join(map(repr, unknown))}; "
-                          "expected [controller]")
+        raise ConfigError(
+            f"{where}: unknown table(s) {', '.join(map(repr, unknown))}; expected [controller]"
+        )
     if "controller" not in doc:
         raise ConfigError(f"{where}: missing table [controller]")
     table = doc["controller"]
@@ -332,8 +342,10 @@ def step(
     ``command`` is the rig/signals.py :class:`TorqueCommand` (right wheel +tau_i, left
     wheel -tau_i).
     """
-    sf, of = step_bridge(p, s.front, measurement.y_f, measurement.psi_f,
-                         reference.y_ref_f, torque_limit, enabled)
-    sr, orr = step_bridge(p, s.rear, measurement.y_r, measurement.psi_r,
-                          reference.y_ref_r, torque_limit, enabled)
+    sf, of = step_bridge(
+        p, s.front, measurement.y_f, measurement.psi_f, reference.y_ref_f, torque_limit, enabled
+    )
+    sr, orr = step_bridge(
+        p, s.rear, measurement.y_r, measurement.psi_r, reference.y_ref_r, torque_limit, enabled
+    )
     return CascadeState(sf, sr), CascadeOutput(TorqueCommand(of.tau, orr.tau), of, orr)

@@ -347,6 +347,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="latency run with SCHED_FIFO 80, CPU 1 and mlockall (needs the "
                          "limits of deploy/rig-daemon.service)")
     ap.add_argument("--no-record", action="store_true", help="latency run without recording")
+    ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                    help="latency run: a config override (repeatable), e.g. "
+                         "recorder.writer='\"thread\"'")
     ap.add_argument("--json", type=Path, help="also write the figures as JSON")
     args = ap.parse_args(argv)
     results: dict[str, Any] = {}
@@ -364,6 +367,7 @@ def main(argv: list[str] | None = None) -> int:
                                "loop.mlockall=true") if args.rt else ()
         if args.no_record:
             rt = (*rt, "recorder.enabled=false")
+        rt = (*rt, *args.set)
         results["latency"] = lat = bench_latency(args.duration, args.rate, Path(tmp),
                                                  args.transport, rt)
     print(f"latency ({args.transport}, recording {'off' if args.no_record else 'on'}) at "

@@ -89,6 +89,9 @@ COMPONENT_SECTIONS = {
 """Override section -> the [files] key of the component file whose table it is."""
 
 # Topics of the recording (docs/logging.md, "The daemon's channels").
+SHIP_PRIORITY_BELOW_LOOP = 10
+"""The recorder's shipper thread runs SCHED_FIFO this much below the loop (when the loop
+runs SCHED_FIFO), on the loop's CPUs: it takes the loop's idle time, never its cycle."""
 TOPIC_CAN_RX = "/can/rx"
 TOPIC_CAN_TX = "/can/tx"
 TOPIC_LASER = "/meas/laser"
@@ -652,8 +655,17 @@ class Daemon:
         self.iface.frame_tap = self.cycle.on_frame
         self.loop = Loop(self.cycle, lc, stats=self.stats, apply_rt=apply_rt)
         loop = self.loop
-        # the writer thread works between the cycles, not during them (rig/recorder.py)
-        self.recorder.align_to_loop(lambda: loop.t0_ns, lc.period_ns)
+        # the recorder's thread works between the cycles, not during them, and with the
+        # RT options on the loop's core beneath the loop (rig/recorder.py, align_to_loop)
+        rt = apply_rt and lc.sched_fifo_priority > 0
+        self.recorder.align_to_loop(
+            lambda: loop.t0_ns,
+            lc.period_ns,
+            sched_fifo_priority=max(1, lc.sched_fifo_priority - SHIP_PRIORITY_BELOW_LOOP)
+            if rt
+            else 0,
+            cpu_affinity=lc.cpu_affinity if apply_rt else (),
+        )
         self._thread: threading.Thread | None = None
         self.loop_result: LoopResult | None = None
         self.loop_error = ""
@@ -844,7 +856,7 @@ class Daemon:
     @property
     def rt_results(self) -> tuple[RtResult, ...]:
         """What the real-time set-up reported (after the loop started)."""
-        return self.loop.rt_results
+        return self.loop.rt_results + self.recorder.ship_rt_results
 
     def stop(self, timeout_s: float = 5.0) -> None:
         """Stop the loop, send zero torque and a DISABLED heartbeat, close the bus and

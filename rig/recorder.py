@@ -66,6 +66,7 @@ from mcap.writer import CompressionType, IndexType, Writer
 from rig.config import CONFIG_DIR, bounded, from_table, load_toml
 from rig.errors import ConfigError, InitializationError, OperationError
 from rig.recorder_link import Link
+from rig.rt import RtResult, set_affinity, set_sched_fifo
 
 CAN_FRAME_SCHEMA: Final = "rig.CanFrame"
 """Schema name of CAN frame channels (see :meth:`Recorder.register_frame_channel`)."""
@@ -388,6 +389,14 @@ class Recorder:
         self._ship_invalid = 0
         self._ship_last_invalid = ""
         self._stop_timeout_s = 30.0
+        self._ship_rt: tuple[int, tuple[int, ...]] = (0, ())
+        self._writer_rt: tuple[RtResult, ...] = ()
+        self.writer_pid = 0
+        """Process id of the newest writer process (0: none started yet)."""
+        self.ship_rt_results: tuple[RtResult, ...] = ()
+        """What the operating system said to the shipper thread's real-time settings
+        (see :meth:`align_to_loop`); empty until a recording with the writer process
+        has started."""
 
     # ------------------------------------------------------------------ set-up
     def _add_spec(
@@ -570,7 +579,14 @@ class Recorder:
             n += 1
         return path
 
-    def align_to_loop(self, t0_ns: Callable[[], int], period_ns: int) -> None:
+    def align_to_loop(
+        self,
+        t0_ns: Callable[[], int],
+        period_ns: int,
+        *,
+        sched_fifo_priority: int = 0,
+        cpu_affinity: tuple[int, ...] = (),
+    ) -> None:
         """Let the writer thread work only in the gap between two control cycles.
 
         ``t0_ns()`` gives the loop's deadline 0 on the ``time.monotonic_ns`` clock (0
@@ -580,8 +596,19 @@ class Recorder:
         sleeps, not while it runs: with the writer running at any time a waking loop
         waited for the GIL after every blocking call (measured: 1 % overruns at 1 kHz
         against 0.14 % without the recorder).
+
+        With the writer process, ``sched_fifo_priority`` (1..99, below the loop's) and
+        ``cpu_affinity`` (the loop's CPUs) put the shipper thread on the loop's core
+        under SCHED_FIFO, beneath the loop: it then runs only while the loop sleeps,
+        and no ordinary process can preempt it while it holds the GIL (a descheduled
+        GIL holder would keep a waking loop waiting for a whole time slice). The writer
+        process is then kept off the loop's CPUs (on a kernel without full preemption,
+        its file writes would otherwise delay the loop's wake-up). What the operating
+        system refuses is reported in :attr:`ship_rt_results`; 0 and ``()`` leave the
+        threads alone.
         """
         self._phase = (t0_ns, period_ns)
+        self._ship_rt = (sched_fifo_priority, tuple(cpu_affinity))
 
     def start(
         self,
@@ -644,6 +671,39 @@ class Recorder:
             self._thread.start()
             return p
 
+    def _keep_off_loop_cpus(self, pid: int) -> tuple[RtResult, ...]:
+        """Pin the writer process to the CPUs the loop does not use (when it uses some)."""
+        loop_cpus = set(self._ship_rt[1])
+        if not loop_cpus or not hasattr(os, "sched_setaffinity"):
+            return ()
+        others = sorted(os.sched_getaffinity(0) - loop_cpus)
+        key = "cpu_affinity"
+        if not others:
+            return (
+                RtResult(
+                    key,
+                    False,
+                    f"recorder writer process shares the loop's CPUs "
+                    f"{sorted(loop_cpus)}: no other CPU is allowed",
+                ),
+            )
+        try:
+            os.sched_setaffinity(pid, others)
+        except OSError as exc:
+            return (
+                RtResult(
+                    key, False, f"recorder writer process not moved off the loop's CPUs: {exc}"
+                ),
+            )
+        return (
+            RtResult(
+                key,
+                True,
+                f"recorder writer process pinned to CPUs {others}, off "
+                f"the loop's {sorted(loop_cpus)}",
+            ),
+        )
+
     def _spawn_writer(self, context: _FileContext) -> tuple[subprocess.Popen[bytes], Link]:
         """Start ``python -m rig.recorder_proc`` and send it the set-up."""
         ours, theirs = socket.socketpair()
@@ -670,6 +730,8 @@ class Recorder:
             raise InitializationError(self._error) from exc
         finally:
             theirs.close()
+        self._writer_rt = self._keep_off_loop_cpus(proc.pid)
+        self.writer_pid = proc.pid
         link = Link(ours)
         try:
             link.send_bytes(setup)
@@ -781,6 +843,13 @@ class Recorder:
         poll_s = self.config.poll_interval_s
         gap = self._gap_wait if self._phase is not None else None
         sleep = time.sleep
+        priority, cpus = self._ship_rt
+        results: list[RtResult] = []
+        if cpus:
+            results.append(set_affinity(cpus, "recorder shipper thread"))
+        if priority:
+            results.append(set_sched_fifo(priority, "recorder shipper thread"))
+        self.ship_rt_results = (*self._writer_rt, *results)
         try:
             while True:
                 if queue:
@@ -812,7 +881,9 @@ class Recorder:
         """One batch message; a tuple that cannot be pickled is counted invalid."""
         dumps = pickle.dumps
         try:
-            return dumps(("batch", self._dropped, len(self._queue), items), protocol=5)
+            return dumps(
+                ("batch", self._dropped, len(self._queue), *self._loop_phase(), items), protocol=5
+            )
         except Exception:
             good = []
             for item in items:
@@ -826,7 +897,9 @@ class Recorder:
                     )
                     continue
                 good.append(item)
-            return dumps(("batch", self._dropped, len(self._queue), good), protocol=5)
+            return dumps(
+                ("batch", self._dropped, len(self._queue), *self._loop_phase(), good), protocol=5
+            )
 
     def _take_report(self, msg: Any) -> str:
         """Copy a writer process report into the counters; returns its state."""
@@ -878,19 +951,30 @@ class Recorder:
         phase = self._phase
         if phase is None:
             return
-        t0 = phase[0]()
-        if not t0:
-            return
-        period = phase[1]
-        after = int(self.config.loop_gap_after_s * 1e9)
-        before = int(self.config.loop_gap_before_s * 1e9)
-        if after + before >= period:
-            return
-        x = (time.monotonic_ns() - t0) % period
-        if x < after:
-            time.sleep((after - x) * 1e-9)
-        elif x > period - before:
-            time.sleep((period - x + after) * 1e-9)
+        cfg = self.config
+        wait_for_gap(
+            phase[0](), phase[1], int(cfg.loop_gap_after_s * 1e9), int(cfg.loop_gap_before_s * 1e9)
+        )
+
+    def _loop_phase(self) -> tuple[int, int]:
+        """(deadline 0 [ns, monotonic], period [ns]) of the aligned loop; (0, 0) if none."""
+        phase = self._phase
+        return (phase[0](), phase[1]) if phase is not None else (0, 0)
+
+
+def wait_for_gap(t0_ns: int, period_ns: int, after_ns: int, before_ns: int) -> None:
+    """Sleep until a loop with deadline 0 at ``t0_ns`` (``time.monotonic_ns``; 0: no
+    loop yet) and period ``period_ns`` is between two cycles: from ``after_ns`` after a
+    deadline until ``before_ns`` before the next. Returns at once when inside the gap or
+    when the gap is empty. The monotonic clock is system-wide, so another process (the
+    writer) can align itself too."""
+    if not t0_ns or after_ns + before_ns >= period_ns:
+        return
+    x = (time.monotonic_ns() - t0_ns) % period_ns
+    if x < after_ns:
+        time.sleep((after_ns - x) * 1e-9)
+    elif x > period_ns - before_ns:
+        time.sleep((period_ns - x + after_ns) * 1e-9)
 
 
 @dataclass(frozen=True)

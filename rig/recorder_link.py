@@ -7,7 +7,8 @@ than its timeout. Messages (see :mod:`rig.recorder_proc`):
 
 recording process -> writer
     ``("setup", RecorderConfig, tuple[ChannelSpec, ...], _FileContext)`` once, first;
-    ``("batch", dropped, queue_depth, [(channel_id, t_ns, values), ...])``;
+    ``("batch", dropped, queue_depth, loop_t0_ns, loop_period_ns,
+    [(channel_id, t_ns, values), ...])`` (the loop's phase, 0 0 when not aligned);
     ``("stop", dropped)`` last.
 writer -> recording process
     ``("status", state, error, written, durable, invalid, chunks, bytes, last_invalid)``
@@ -26,6 +27,11 @@ import struct
 from typing import Any, Final
 
 _HEADER: Final = struct.Struct("<I")
+_RECV_CHUNK: Final = 1 << 16
+"""Bytes one receive takes at most, into a buffer allocated once: a fresh large buffer
+per receive is an mmap and munmap each time, and under mlockall (the daemon's RT
+option) a populated, locked mapping whose page faults and mm lock stall the loop
+thread of the same process."""
 MAX_MESSAGE: Final = 1 << 30
 """Largest message accepted [B]; a longer length header means a corrupt stream."""
 
@@ -37,6 +43,8 @@ class Link:
         self.sock = sock
         self._buf = bytearray()
         self._eof = False
+        self._chunk = bytearray(_RECV_CHUNK)
+        self._view = memoryview(self._chunk)
 
     def fileno(self) -> int:
         """The socket's file descriptor."""
@@ -73,11 +81,11 @@ class Link:
             ready, _, _ = select.select([self.sock], [], [], timeout_s)
             if not ready:
                 return False
-        data = self.sock.recv(1 << 20)
-        if not data:
+        n = self.sock.recv_into(self._chunk)
+        if not n:
             self._eof = True
             return False
-        self._buf += data
+        self._buf += self._view[:n]
         return True
 
     def recv(self, timeout_s: float | None) -> Any | None:

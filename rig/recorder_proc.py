@@ -7,6 +7,12 @@ all the work the recording process must not do on its own GIL: JSON encoding, MC
 records, chunk compression, file writes and fsync. It reports its counters back after
 every chunk and at least every ``status_interval_s``.
 
+Each batch carries the control loop's phase (deadline 0 and period on the system-wide
+monotonic clock); the writer then encodes and closes chunks only in the gap between
+two cycles, like the writer thread (:meth:`rig.recorder.Recorder.align_to_loop`). On
+the 2-vCPU development machines, work on one CPU while the loop wakes on the other
+delays the loop measurably even when the two share nothing (BENCHMARKS.md).
+
 It ends when it receives ``stop`` (it finishes the file and reports ``stopped``) or
 when the recording process goes away (end of file on the socket: it finishes the file
 with everything it has received, so a SIGKILL of the daemon alone loses only the
@@ -26,7 +32,7 @@ import sys
 import time
 from typing import Any, Final
 
-from rig.recorder import RecorderConfig, _Counters, _FileContext, _McapFile
+from rig.recorder import RecorderConfig, _Counters, _FileContext, _McapFile, wait_for_gap
 from rig.recorder_link import Link
 
 _REPORT_S: Final = 0.02
@@ -82,7 +88,14 @@ def serve(link: Link) -> int:
         _report(link, "failed", f"cannot create {context.path}: {exc}", counters)
         _linger(link)
         return 1
-    file = _McapFile(config, specs, stream, context, counters)
+    phase = [0, 0]  # the loop's deadline 0 [ns] and period [ns], from the batches
+    after = int(config.loop_gap_after_s * 1e9)
+    before = int(config.loop_gap_before_s * 1e9)
+
+    def gap() -> None:
+        wait_for_gap(phase[0], phase[1], after, before)
+
+    file = _McapFile(config, specs, stream, context, counters, gap)
     try:
         file.open()
         _report(link, "recording", "", counters)
@@ -95,9 +108,10 @@ def serve(link: Link) -> int:
                 break  # the recording process is gone: finish what we have
             if msg is not None:
                 if msg[0] == "batch":
-                    _, dropped, depth, items = msg
+                    _, dropped, depth, phase[0], phase[1], items = msg
                     write = file.write
                     for cid, t_ns, values in items:
+                        gap()
                         write(cid, t_ns, values)
                 elif msg[0] == "stop":
                     dropped = msg[1]

@@ -178,8 +178,9 @@ def _rlimit_text(which: int, unit: str) -> str:
     return f"soft {fmt(soft)}, hard {fmt(hard)}"
 
 
-def set_sched_fifo(priority: int) -> RtResult:
-    """Put the calling thread under SCHED_FIFO at ``priority`` (1..99)."""
+def set_sched_fifo(priority: int, who: str = "loop thread") -> RtResult:
+    """Put the calling thread (``who``, for the message) under SCHED_FIFO at
+    ``priority`` (1..99)."""
     key = "sched_fifo_priority"
     if not hasattr(os, "sched_setscheduler"):
         return RtResult(key, False, "SCHED_FIFO is not available on this operating system")
@@ -200,11 +201,11 @@ def set_sched_fifo(priority: int) -> RtResult:
         return RtResult(
             key, False, f"SCHED_FIFO priority {priority} refused: {_errno_text(code)}{hint}"
         )
-    return RtResult(key, True, f"loop thread runs SCHED_FIFO priority {priority}")
+    return RtResult(key, True, f"{who} runs SCHED_FIFO priority {priority}")
 
 
-def set_affinity(cpus: tuple[int, ...]) -> RtResult:
-    """Pin the calling thread to ``cpus``."""
+def set_affinity(cpus: tuple[int, ...], who: str = "loop thread") -> RtResult:
+    """Pin the calling thread (``who``, for the message) to ``cpus``."""
     key = "cpu_affinity"
     if not hasattr(os, "sched_setaffinity"):
         return RtResult(key, False, "CPU affinity is not available on this operating system")
@@ -226,7 +227,7 @@ def set_affinity(cpus: tuple[int, ...]) -> RtResult:
                 f"(allowed: {allowed}; the machine has {os.cpu_count()} CPU(s))"
             )
         return RtResult(key, False, f"affinity to CPUs {wanted} refused: {_errno_text(code)}{hint}")
-    return RtResult(key, True, f"loop thread pinned to CPUs {wanted}")
+    return RtResult(key, True, f"{who} pinned to CPUs {wanted}")
 
 
 def lock_memory(libc: _Libc | None = None) -> RtResult:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import random
 import signal
 import subprocess
 import sys
@@ -520,3 +521,45 @@ def test_writer_aligned_to_the_loop_works_only_between_cycles(tmp_path: Path, wr
     inside = sum(1 for x in phases if 300_000 <= x <= 700_000)
     # time.sleep wakes late by up to the timer slack and scheduling delay: allow a few
     assert inside >= 0.9 * len(phases), sorted(phases)[:5]
+
+
+def test_wait_for_gap_returns_inside_the_gap_on_the_shared_clock() -> None:
+    """The writer process aligns itself with this function on the system-wide monotonic
+    clock: it returns inside [after, period - before] of the loop's phase, at once when
+    there is no loop yet or no gap."""
+    from rig.recorder import wait_for_gap
+
+    period, after, before = 1_000_000, 300_000, 300_000
+    t0 = time.monotonic_ns()
+    phases = []
+    for _ in range(200):
+        wait_for_gap(t0, period, after, before)
+        phases.append((time.monotonic_ns() - t0) % period)
+        time.sleep(0.0007 * random.random())
+    inside = sum(1 for x in phases if after <= x <= period - before + 50_000)
+    assert inside >= 0.9 * len(phases), sorted(phases)[:5]
+    start = time.monotonic_ns()
+    wait_for_gap(0, period, after, before)  # no loop yet
+    wait_for_gap(t0, period, 600_000, 400_000)  # no gap
+    assert time.monotonic_ns() - start < 5_000_000
+
+
+@pytest.mark.skipif(
+    not hasattr(os, "sched_setaffinity") or len(os.sched_getaffinity(0)) < 2,
+    reason="needs two CPUs",
+)
+def test_writer_process_is_kept_off_the_loop_cpus(tmp_path: Path) -> None:
+    loop_cpu = max(os.sched_getaffinity(0))
+    rec = Recorder(RecorderConfig())
+    cid = rec.register_channel("/x", "t.X", ["a"])
+    rec.align_to_loop(lambda: 0, 1_000_000, cpu_affinity=(loop_cpu,))
+    rec.start(tmp_path / "a.mcap")
+    try:
+        assert rec.writer_pid > 0
+        assert loop_cpu not in os.sched_getaffinity(rec.writer_pid)
+        rec.push(cid, T0, (1.0,))
+        _wait(lambda: bool(rec.ship_rt_results))
+        assert any("writer process pinned" in r.message for r in rec.ship_rt_results)
+    finally:
+        rec.stop()
+    assert [m.data["a"] for m in logread.iter_messages(tmp_path / "a.mcap", "/x")] == [1.0]

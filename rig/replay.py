@@ -65,11 +65,10 @@ from control.cascade import (
     CascadeState,
     ControllerParams,
     params_from_document,
-    step,
+    step_bridge,
 )
 from rig import logread
 from rig.errors import ConfigError, LogFormatError
-from rig.signals import LaserMeasurement, LateralReference
 
 TOPIC_LASER = "/meas/laser"
 TOPIC_REFERENCE = "/ref/lateral"
@@ -408,39 +407,53 @@ def _starts_at_reset(
     The replayed torques are written to ``tau_f``/``tau_r`` when given (they are what
     :func:`_run` would compute for these rows with the log's parameters)."""
     p = log.params
-    s = RESET_STATE
-    for k in range(end):
-        s, out = step(
-            p,
-            s,
-            LaserMeasurement(
-                float(log.y_f[k]), float(log.psi_f[k]), float(log.y_r[k]), float(log.psi_r[k])
-            ),
-            LateralReference(float(log.y_ref_f[k]), float(log.y_ref_r[k])),
-            float(log.torque_limit[k]),
-            bool(log.enabled[k]),
-        )
-        f, r = out.front, out.rear
+    cols = _inputs(log, 0, end)
+    want = [getattr(log, name)[:end].tolist() for name in _LOGGED_OUTPUTS]
+    sf, sr = RESET_STATE.front, RESET_STATE.rear
+    bridge = step_bridge
+    for k, (yf, pf, yr, pr, rf, rr, lim, en, tf, tr, vf, vr, i_f, i_r, d_f, d_r) in enumerate(
+        zip(*cols, *want, strict=True)
+    ):
+        sf, f = bridge(p, sf, yf, pf, rf, lim, en)
+        sr, r = bridge(p, sr, yr, pr, rr, lim, en)
         if not (
-            f.tau == log.tau_f[k]
-            and r.tau == log.tau_r[k]
-            and f.valid == log.valid_f[k]
-            and r.valid == log.valid_r[k]
-            and _same(f.integrator, log.integrator_f[k])
-            and _same(r.integrator, log.integrator_r[k])
-            and _same(f.derivative, log.derivative_f[k])
-            and _same(r.derivative, log.derivative_r[k])
+            f.tau == tf
+            and r.tau == tr
+            and f.valid == vf
+            and r.valid == vr
+            and _same(f.integrator, i_f)
+            and _same(r.integrator, i_r)
+            and _same(f.derivative, d_f)
+            and _same(r.derivative, d_r)
         ):
             return None
         if tau_f is not None and tau_r is not None:
-            cmd = out.command
-            tau_f[k] = cmd.tau_f
-            tau_r[k] = cmd.tau_r
-    return s
+            tau_f[k] = f.tau
+            tau_r[k] = r.tau
+    return CascadeState(sf, sr)
 
 
 def _same(a: float, b: float) -> bool:
     return a == b or (a != a and b != b)
+
+
+def _inputs(log: ReplayLog, first: int, end: int) -> list[list[Any]]:
+    """The controller's inputs of rows first..end-1 as Python floats and bools:
+    y_f, psi_f, y_r, psi_r, y_ref_f, y_ref_r, torque_limit, enabled."""
+    return [getattr(log, name)[first:end].tolist() for name in _INPUTS]
+
+
+_INPUTS = ("y_f", "psi_f", "y_r", "psi_r", "y_ref_f", "y_ref_r", "torque_limit", "enabled")
+_LOGGED_OUTPUTS = (
+    "tau_f",
+    "tau_r",
+    "valid_f",
+    "valid_r",
+    "integrator_f",
+    "integrator_r",
+    "derivative_f",
+    "derivative_r",
+)
 
 
 def _run(
@@ -452,23 +465,22 @@ def _run(
     tau_f: list[float],
     tau_r: list[float],
 ) -> None:
-    """Step the controller over rows first..end-1, writing the torques in place."""
-    y_f = log.y_f.tolist()
-    psi_f = log.psi_f.tolist()
-    y_r = log.y_r.tolist()
-    psi_r = log.psi_r.tolist()
-    ref_f = log.y_ref_f.tolist()
-    ref_r = log.y_ref_r.tolist()
-    lim = log.torque_limit.tolist()
-    en = log.enabled.tolist()
-    meas, ref, stp = LaserMeasurement, LateralReference, step
-    for k in range(first, end):
-        s, out = stp(
-            p, s, meas(y_f[k], psi_f[k], y_r[k], psi_r[k]), ref(ref_f[k], ref_r[k]), lim[k], en[k]
-        )
-        cmd = out.command
-        tau_f[k] = cmd.tau_f
-        tau_r[k] = cmd.tau_r
+    """Step the controller over rows first..end-1, writing the torques in place.
+
+    control/cascade.py ``step`` is ``step_bridge`` on each bridge with the shared
+    torque limit and enable flag, and its command is the two bridges' ``tau``; calling
+    ``step_bridge`` directly gives the same floats without building the per-cycle
+    measurement, reference and cascade objects (tests/test_replay.py checks the
+    torques against ``step``)."""
+    sf, sr = s.front, s.rear
+    bridge = step_bridge
+    k = first
+    for yf, pf, yr, pr, rf, rr, lim, en in zip(*_inputs(log, first, end), strict=True):
+        sf, f = bridge(p, sf, yf, pf, rf, lim, en)
+        sr, r = bridge(p, sr, yr, pr, rr, lim, en)
+        tau_f[k] = f.tau
+        tau_r[k] = r.tau
+        k += 1
 
 
 def _diff(got: Array, want: Array, mask: npt.NDArray[np.bool_]) -> BridgeDiff:

@@ -24,6 +24,7 @@ import pickle
 import select
 import socket
 import struct
+import time
 from typing import Any, Final
 
 _HEADER: Final = struct.Struct("<I")
@@ -117,9 +118,19 @@ class Link:
                     raise EOFError("recorder link: the peer closed the socket")
                 return out
 
-    def discard(self) -> None:
-        """Forget what has been received and not yet taken."""
+    def drain(self, timeout_s: float) -> bool:
+        """Read and throw away raw bytes until the peer closes (True) or ``timeout_s``
+        [s] passes (False); the framing is not kept, so nothing can be received after."""
         self._buf.clear()
+        deadline = time.monotonic() + timeout_s
+        while not self._eof:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return False
+            ready, _, _ = select.select([self.sock], [], [], left)
+            if ready and not self.sock.recv_into(self._chunk):
+                self._eof = True
+        return True
 
     def close(self) -> None:
         """Close this end."""

@@ -57,16 +57,15 @@ def _report(link: Link, state: str, error: str, c: _Counters) -> None:
         )
 
 
-def _linger(link: Link, timeout_s: float = 5.0) -> None:
+def _linger(link: Link, timeout_s: float = 300.0) -> None:
     """Read and discard until the recording process closes its end (at most
     ``timeout_s`` [s]): closing a Unix socket with unread data in it resets the
-    connection, and the peer would lose the report just sent."""
-    deadline = time.monotonic() + timeout_s
-    with contextlib.suppress(OSError, EOFError):
+    connection, and the peer would lose the report just sent. The recording process
+    closes as soon as its shipper thread has read the report, which may take seconds
+    when the process's other threads keep the GIL busy; if it dies, its end closes."""
+    with contextlib.suppress(OSError):
         link.sock.shutdown(socket.SHUT_WR)
-        while time.monotonic() < deadline:
-            link.recv(0.1)
-            link.discard()
+        link.drain(timeout_s)
 
 
 def serve(link: Link) -> int:

@@ -57,3 +57,17 @@ def test_a_corrupt_length_is_refused() -> None:
     with pytest.raises(OSError):
         b.close()
         a.send_bytes(bytes(1 << 22))  # the peer is gone: the sender sees it
+
+
+def test_drain_reads_raw_bytes_until_the_peer_closes() -> None:
+    """The writer's linger after a failure: it must swallow whole and partial messages
+    alike (dropping parsed state mid-frame would desynchronise the framing)."""
+    a, b = _pair()
+    for i in range(50):
+        a.send(("batch", 0, 0, 0, 0, [(1, i, (float(i),))] * 100))
+    assert b.recv(1.0) is not None  # one message taken, the rest partly buffered
+    assert b.drain(0.05) is False  # the peer is still there
+    a.close()
+    assert b.drain(1.0) is True
+    with pytest.raises(EOFError):
+        b.poll()

@@ -58,7 +58,7 @@ from rig.config import CONFIG_DIR, apply_overrides, bounded, from_table, load_to
 from rig.errors import ConfigError, InitializationError, OperationError, RigError
 from rig.loop import Loop, LoopResult
 from rig.loopstats import LoopStats, LoopStatsSummary, check_warnings
-from rig.recorder import Field, Recorder, RecorderConfig, RecorderStatus
+from rig.recorder import Field, Recorder, RecorderConfig, RecorderStatus, shipper_rt
 from rig.rt import LoopConfig, RtResult, describe, loop_config_from_doc
 from rig.safety import (
     RecentCount,
@@ -89,9 +89,6 @@ COMPONENT_SECTIONS = {
 """Override section -> the [files] key of the component file whose table it is."""
 
 # Topics of the recording (docs/logging.md, "The daemon's channels").
-SHIP_PRIORITY_BELOW_LOOP = 10
-"""The recorder's shipper thread runs SCHED_FIFO this much below the loop (when the loop
-runs SCHED_FIFO), on the loop's CPUs: it takes the loop's idle time, never its cycle."""
 TOPIC_CAN_RX = "/can/rx"
 TOPIC_CAN_TX = "/can/tx"
 TOPIC_LASER = "/meas/laser"
@@ -110,7 +107,6 @@ _NAN = float("nan")
 NO_MEASUREMENT = LaserMeasurement(_NAN, _NAN, _NAN, _NAN)
 """What the controller and the watchdogs see before both lasers have sent a valid frame
 (NaN: out of range for the safety machine, zero torque from the controller)."""
-
 
 
 # ---------------------------------------------------------------------------- config
@@ -225,9 +221,7 @@ class RigConfig:
         }
 
 
-def load_rig_config(
-    path: str | Path | None = None, overrides: Sequence[str] = ()
-) -> RigConfig:
+def load_rig_config(path: str | Path | None = None, overrides: Sequence[str] = ()) -> RigConfig:
     """Load rig.toml (default config/rig.toml), its component files and the overrides.
 
     ``overrides`` are ``section.key=value`` strings (values parsed as TOML); the section
@@ -454,11 +448,11 @@ class DaemonCycle:
             s = self.ref_step
             gf = target[0]
             gr = target[1]
-            y_f = (y_f + s if y_f + s < gf else gf) if y_f < gf else (
-                y_f - s if y_f - s > gf else gf
+            y_f = (
+                (y_f + s if y_f + s < gf else gf) if y_f < gf else (y_f - s if y_f - s > gf else gf)
             )
-            y_r = (y_r + s if y_r + s < gr else gr) if y_r < gr else (
-                y_r - s if y_r - s > gr else gr
+            y_r = (
+                (y_r + s if y_r + s < gr else gr) if y_r < gr else (y_r - s if y_r - s > gr else gr)
             )
             ref = LateralReference(y_f, y_r)
             self.reference = ref
@@ -543,8 +537,15 @@ class DaemonCycle:
         push(
             d.ch_laser,
             t_ns,
-            (m.y_f, m.psi_f, m.y_r, m.psi_r, inputs.laser_age_f, inputs.laser_age_r,
-             laser is not None),
+            (
+                m.y_f,
+                m.psi_f,
+                m.y_r,
+                m.psi_r,
+                inputs.laser_age_f,
+                inputs.laser_age_r,
+                laser is not None,
+            ),
         )
         push(d.ch_reference, t_ns, (y_f, y_r, target[0], target[1]))
         f = ctl.front
@@ -552,18 +553,39 @@ class DaemonCycle:
         push(
             d.ch_cascade,
             t_ns,
-            (f.e_y, f.psi_ref, f.e_psi, f.integrator, f.derivative, f.saturated,
-             f.ref_limited, f.valid,
-             b.e_y, b.psi_ref, b.e_psi, b.integrator, b.derivative, b.saturated,
-             b.ref_limited, b.valid),
+            (
+                f.e_y,
+                f.psi_ref,
+                f.e_psi,
+                f.integrator,
+                f.derivative,
+                f.saturated,
+                f.ref_limited,
+                f.valid,
+                b.e_y,
+                b.psi_ref,
+                b.e_psi,
+                b.integrator,
+                b.derivative,
+                b.saturated,
+                b.ref_limited,
+                b.valid,
+            ),
         )
         sent = self.command
         push(d.ch_torque, t_ns, (sent.tau_f, sent.tau_r, out.torque_limit_Nm))
         push(
             d.ch_state,
             t_ns,
-            (int(out.state), out.state.name, out.controller_active, out.fault, e2e,
-             inputs.plant_heartbeat_age, inputs.converter_heartbeat_age),
+            (
+                int(out.state),
+                out.state.name,
+                out.controller_active,
+                out.fault,
+                e2e,
+                inputs.plant_heartbeat_age,
+                inputs.converter_heartbeat_age,
+            ),
         )
         if k % self.timing_every == 0:
             j = stats._i - 1
@@ -572,10 +594,17 @@ class DaemonCycle:
             push(
                 d.ch_timing,
                 t_ns,
-                (dt, stats._lateness[j] * 1e-9, stats._read[j] * 1e-9,
-                 stats._update[j] * 1e-9, stats._write[j] * 1e-9,
-                 self.latency_ns * 1e-9 if self.latency_ns >= 0 else _NAN,
-                 stats.last_skipped, stats.window_overruns, stats.overruns_total),
+                (
+                    dt,
+                    stats._lateness[j] * 1e-9,
+                    stats._read[j] * 1e-9,
+                    stats._update[j] * 1e-9,
+                    stats._write[j] * 1e-9,
+                    self.latency_ns * 1e-9 if self.latency_ns >= 0 else _NAN,
+                    stats.last_skipped,
+                    stats.window_overruns,
+                    stats.overruns_total,
+                ),
             )
         if k % self.health_every == 0:
             h = self.health
@@ -583,10 +612,23 @@ class DaemonCycle:
                 push(
                     d.ch_bus,
                     t_ns,
-                    (h.e2e_errors, h.error_frames, h.bus_off, h.tx_drops, h.tx_errors,
-                     h.rx_errors, h.cmd_clamped, h.cmd_invalid, h.laser_stale, h.motor_stale,
-                     h.roller_stale, h.plant_state, h.plant_overruns,
-                     h.plant_heartbeat_age, h.converter_heartbeat_age),
+                    (
+                        h.e2e_errors,
+                        h.error_frames,
+                        h.bus_off,
+                        h.tx_drops,
+                        h.tx_errors,
+                        h.rx_errors,
+                        h.cmd_clamped,
+                        h.cmd_invalid,
+                        h.laser_stale,
+                        h.motor_stale,
+                        h.roller_stale,
+                        h.plant_state,
+                        h.plant_overruns,
+                        h.plant_heartbeat_age,
+                        h.converter_heartbeat_age,
+                    ),
                 )
 
     def write(self, t: float, dt: float) -> None:
@@ -630,9 +672,7 @@ class Daemon:
             raise InitializationError(f"cannot read the DBC {config.bus.dbc_path}: {exc}") from exc
         self.codec = Codec.from_file(config.bus.dbc_path)
         self.iface = RigCanInterface(config.bus, self.codec, bus_factory)
-        self.safety = SafetyMachine(
-            config.safety, config.controller.tau_max, config.loop.period_s
-        )
+        self.safety = SafetyMachine(config.safety, config.controller.tau_max, config.loop.period_s)
         lc = config.loop
         self.stats = LoopStats(lc.stats_window, lc.overrun_window, lc.period_s)
         self.recorder = Recorder(
@@ -657,14 +697,9 @@ class Daemon:
         loop = self.loop
         # the recorder's thread works between the cycles, not during them, and with the
         # RT options on the loop's core beneath the loop (rig/recorder.py, align_to_loop)
-        rt = apply_rt and lc.sched_fifo_priority > 0
+        prio, cpus = shipper_rt(lc, apply_rt)
         self.recorder.align_to_loop(
-            lambda: loop.t0_ns,
-            lc.period_ns,
-            sched_fifo_priority=max(1, lc.sched_fifo_priority - SHIP_PRIORITY_BELOW_LOOP)
-            if rt
-            else 0,
-            cpu_affinity=lc.cpu_affinity if apply_rt else (),
+            lambda: loop.t0_ns, lc.period_ns, sched_fifo_priority=prio, cpu_affinity=cpus
         )
         self._thread: threading.Thread | None = None
         self.loop_result: LoopResult | None = None
@@ -717,7 +752,9 @@ class Daemon:
                 Field(f"valid_{i}", "boolean", description="inputs finite"),
             ]
         self.ch_cascade = rec.register_channel(
-            TOPIC_CASCADE, "rig.CascadeInternals", fields,
+            TOPIC_CASCADE,
+            "rig.CascadeInternals",
+            fields,
             description="Controller internals per bridge (control/cascade.py BridgeOutput)",
         )
         self.ch_torque = rec.register_channel(
@@ -755,8 +792,11 @@ class Daemon:
                 Field("read", unit="s", description="previous cycle's read time"),
                 Field("update", unit="s", description="previous cycle's update time"),
                 Field("write", unit="s", description="previous cycle's write time"),
-                Field("latency", unit="s", description="previous cycle: laser frame read "
-                      "to torque frame sent"),
+                Field(
+                    "latency",
+                    unit="s",
+                    description="previous cycle: laser frame read to torque frame sent",
+                ),
                 Field("last_skipped", "integer", description="deadlines skipped"),
                 Field("window_overruns", "integer", description="overruns in the window"),
                 Field("overruns_total", "integer"),
@@ -768,7 +808,9 @@ class Daemon:
             for f in dataclasses.fields(LoopStatsSummary)
         ]
         self.ch_loop_stats = rec.register_channel(
-            TOPIC_LOOP_STATS, "rig.LoopStatsSummary", summary_fields,
+            TOPIC_LOOP_STATS,
+            "rig.LoopStatsSummary",
+            summary_fields,
             description="rig.loopstats summary over the stats window (seconds, counts)",
         )
         self.ch_bus = rec.register_channel(

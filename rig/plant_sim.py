@@ -66,7 +66,7 @@ from rig.errors import ConfigError, InitializationError, RigError
 from rig.faults import LASER_FRAMES, Fault, FaultKind, fault_from_json, fault_key, status_key
 from rig.loop import Loop, LoopResult
 from rig.loopstats import LoopStats
-from rig.recorder import Field, Recorder, RecorderConfig, RecorderStatus
+from rig.recorder import Field, Recorder, RecorderConfig, RecorderStatus, shipper_rt
 from rig.rt import LoopConfig, describe, loop_config_from_doc
 
 DEFAULT_PLANT_SIM_TOML = CONFIG_DIR / "plant-sim.toml"
@@ -510,8 +510,12 @@ class PlantSimulator:
         self.recorder_start_error = ""
         """Why the recording did not start ("" if it did or was not asked for)."""
         self._register_channels()
-        # the writer works between the plant's cycles, not during them (rig/recorder.py)
-        self.recorder.align_to_loop(self._loop_t0_ns, setup.loop.period_ns)
+        # the writer works between the plant's cycles, not during them, and with the RT
+        # options on the loop's core beneath the loop (rig/recorder.py, align_to_loop)
+        prio, cpus = shipper_rt(setup.loop)
+        self.recorder.align_to_loop(
+            self._loop_t0_ns, setup.loop.period_ns, sched_fifo_priority=prio, cpu_affinity=cpus
+        )
         if setup.recorder.enabled:
             self.iface.frame_tap = self._on_frame
 

@@ -66,7 +66,7 @@ from mcap.writer import CompressionType, IndexType, Writer
 from rig.config import CONFIG_DIR, bounded, from_table, load_toml
 from rig.errors import ConfigError, InitializationError, OperationError
 from rig.recorder_link import Link
-from rig.rt import RtResult, set_affinity, set_sched_fifo
+from rig.rt import LoopConfig, RtResult, set_affinity, set_sched_fifo
 
 CAN_FRAME_SCHEMA: Final = "rig.CanFrame"
 """Schema name of CAN frame channels (see :meth:`Recorder.register_frame_channel`)."""
@@ -960,6 +960,21 @@ class Recorder:
         """(deadline 0 [ns, monotonic], period [ns]) of the aligned loop; (0, 0) if none."""
         phase = self._phase
         return (phase[0](), phase[1]) if phase is not None else (0, 0)
+
+
+SHIP_PRIORITY_BELOW_LOOP: Final = 10
+"""The shipper thread runs SCHED_FIFO this much below a SCHED_FIFO loop, on its CPUs: it
+takes the loop's idle time, never its cycle."""
+
+
+def shipper_rt(loop: LoopConfig, apply_rt: bool = True) -> tuple[int, tuple[int, ...]]:
+    """(sched_fifo_priority, cpu_affinity) for :meth:`Recorder.align_to_loop` that put
+    the shipper thread beneath the loop configured by ``loop`` on the loop's CPUs;
+    (0, ()) when the loop itself does not ask for them (or ``apply_rt`` is false)."""
+    if not apply_rt:
+        return 0, ()
+    prio = loop.sched_fifo_priority
+    return (max(1, prio - SHIP_PRIORITY_BELOW_LOOP) if prio else 0), tuple(loop.cpu_affinity)
 
 
 def wait_for_gap(t0_ns: int, period_ns: int, after_ns: int, before_ns: int) -> None:

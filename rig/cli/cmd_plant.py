@@ -164,7 +164,7 @@ def run(args: argparse.Namespace) -> int:
         while thread.is_alive():
             thread.join(setup.sim.report_interval_s)
             if not shown_rt and sim.loop is not None and sim.loop.running:
-                for r in sim.loop.rt_results:
+                for r in (*sim.loop.rt_results, *sim.recorder.ship_rt_results):
                     if not r.ok or not args.quiet:
                         print(f"plant: {r}", flush=True)
                 shown_rt = True

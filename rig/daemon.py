@@ -699,7 +699,11 @@ class Daemon:
         # RT options on the loop's core beneath the loop (rig/recorder.py, align_to_loop)
         prio, cpus = shipper_rt(lc, apply_rt)
         self.recorder.align_to_loop(
-            lambda: loop.t0_ns, lc.period_ns, sched_fifo_priority=prio, cpu_affinity=cpus
+            lambda: loop.t0_ns if loop.running else 0,  # 0: no loop, no gap to wait for
+            lc.period_ns,
+            sched_fifo_priority=prio,
+            cpu_affinity=cpus,
+            cycle_end_ns=lambda: loop.cycle_end_ns,
         )
         self._thread: threading.Thread | None = None
         self.loop_result: LoopResult | None = None

@@ -104,6 +104,10 @@ class Loop:
         """What the real-time set-up reported; filled at the start of :meth:`run`."""
         self.t0_ns = 0
         """Monotonic time of deadline 0 [ns]; set when :meth:`run` starts."""
+        self.cycle_end_ns = 0
+        """Monotonic time the newest cycle's write ended [ns] (0 before the first): a
+        helper thread that must not run during a cycle (the recorder's) compares it
+        with the newest deadline."""
         self._stop = False
         self.running = False
 
@@ -184,6 +188,7 @@ class Loop:
             t_update = clock()
             write(t, dt)
             end = clock()
+            self.cycle_end_ns = end
             # Overrun: this cycle ended after the next deadline. Skip every deadline
             # already past; the next one is the first strictly in the future.
             k += 1

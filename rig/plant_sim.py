@@ -514,14 +514,22 @@ class PlantSimulator:
         # options on the loop's core beneath the loop (rig/recorder.py, align_to_loop)
         prio, cpus = shipper_rt(setup.loop)
         self.recorder.align_to_loop(
-            self._loop_t0_ns, setup.loop.period_ns, sched_fifo_priority=prio, cpu_affinity=cpus
+            self._loop_t0_ns,
+            setup.loop.period_ns,
+            sched_fifo_priority=prio,
+            cpu_affinity=cpus,
+            cycle_end_ns=self._loop_cycle_end_ns,
         )
         if setup.recorder.enabled:
             self.iface.frame_tap = self._on_frame
 
+    def _loop_cycle_end_ns(self) -> int:
+        loop = self.loop
+        return loop.cycle_end_ns if loop is not None else 0
+
     def _loop_t0_ns(self) -> int:
         loop = self.loop
-        return loop.t0_ns if loop is not None else 0
+        return loop.t0_ns if loop is not None and loop.running else 0
 
     def _register_channels(self) -> None:
         rec = self.recorder

@@ -586,6 +586,7 @@ class Recorder:
         *,
         sched_fifo_priority: int = 0,
         cpu_affinity: tuple[int, ...] = (),
+        cycle_end_ns: Callable[[], int] | None = None,
     ) -> None:
         """Let the writer thread work only in the gap between two control cycles.
 
@@ -606,8 +607,15 @@ class Recorder:
         its file writes would otherwise delay the loop's wake-up). What the operating
         system refuses is reported in :attr:`ship_rt_results`; 0 and ``()`` leave the
         threads alone.
+
+        ``cycle_end_ns()``, when given, is the time the loop's newest cycle ended
+        (:attr:`rig.loop.Loop.cycle_end_ns`): the threads of this process then start
+        only once the current cycle has really ended, however long it runs (a plant
+        cycle that sends eight frames takes 0.7 ms, longer than ``loop_gap_after_s``),
+        not merely ``loop_gap_after_s`` after its deadline.
         """
         self._phase = (t0_ns, period_ns)
+        self._cycle_end = cycle_end_ns
         self._ship_rt = (sched_fifo_priority, tuple(cpu_affinity))
 
     def start(
@@ -953,7 +961,11 @@ class Recorder:
             return
         cfg = self.config
         wait_for_gap(
-            phase[0](), phase[1], int(cfg.loop_gap_after_s * 1e9), int(cfg.loop_gap_before_s * 1e9)
+            phase[0](),
+            phase[1],
+            int(cfg.loop_gap_after_s * 1e9),
+            int(cfg.loop_gap_before_s * 1e9),
+            self._cycle_end,
         )
 
     def _loop_phase(self) -> tuple[int, int]:
@@ -977,19 +989,44 @@ def shipper_rt(loop: LoopConfig, apply_rt: bool = True) -> tuple[int, tuple[int,
     return (max(1, prio - SHIP_PRIORITY_BELOW_LOOP) if prio else 0), tuple(loop.cpu_affinity)
 
 
-def wait_for_gap(t0_ns: int, period_ns: int, after_ns: int, before_ns: int) -> None:
+def wait_for_gap(
+    t0_ns: int,
+    period_ns: int,
+    after_ns: int,
+    before_ns: int,
+    cycle_end_ns: Callable[[], int] | None = None,
+) -> None:
     """Sleep until a loop with deadline 0 at ``t0_ns`` (``time.monotonic_ns``; 0: no
-    loop yet) and period ``period_ns`` is between two cycles: from ``after_ns`` after a
-    deadline until ``before_ns`` before the next. Returns at once when inside the gap or
-    when the gap is empty. The monotonic clock is system-wide, so another process (the
-    writer) can align itself too."""
+    loop yet) and period ``period_ns`` is between two cycles, and until ``before_ns``
+    before the next deadline at the latest. Between two cycles means: from ``after_ns``
+    after a deadline or, with ``cycle_end_ns`` (the end of the loop's newest cycle
+    [ns]), from the moment the current cycle has ended. Returns at once when already
+    there, when the gap is empty, and after two periods of waiting whatever the loop
+    does (a loop that stopped or overruns for long must not stall its recorder). The
+    monotonic clock is system-wide, so another process (the writer) can align too."""
     if not t0_ns or after_ns + before_ns >= period_ns:
         return
-    x = (time.monotonic_ns() - t0_ns) % period_ns
-    if x < after_ns:
-        time.sleep((after_ns - x) * 1e-9)
-    elif x > period_ns - before_ns:
-        time.sleep((period_ns - x + after_ns) * 1e-9)
+    clock = time.monotonic_ns
+    give_up = clock() + 2 * period_ns
+    while True:
+        now = clock()
+        x = (now - t0_ns) % period_ns
+        if now >= give_up:
+            return
+        if x > period_ns - before_ns:
+            time.sleep((period_ns - x) * 1e-9)  # into the next cycle, then look again
+        elif cycle_end_ns is None:
+            if x >= after_ns:
+                return
+            time.sleep((after_ns - x) * 1e-9)
+        elif cycle_end_ns() >= now - x:
+            return  # the cycle of the newest deadline has ended
+        else:
+            time.sleep(_CYCLE_POLL_S)
+
+
+_CYCLE_POLL_S: Final = 5e-5
+"""How often a waiting thread looks again whether the loop's cycle has ended [s]."""
 
 
 @dataclass(frozen=True)

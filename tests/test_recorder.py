@@ -563,3 +563,31 @@ def test_writer_process_is_kept_off_the_loop_cpus(tmp_path: Path) -> None:
     finally:
         rec.stop()
     assert [m.data["a"] for m in logread.iter_messages(tmp_path / "a.mcap", "/x")] == [1.0]
+
+
+def test_wait_for_gap_waits_for_the_end_of_a_long_cycle() -> None:
+    """With the loop's cycle end known, the gap starts when the cycle has ended, not a
+    fixed time after its deadline: a cycle still running 0.5 ms after its deadline
+    keeps the waiter out although the fixed gap (0.3 ms) would have let it in."""
+    from rig.recorder import wait_for_gap
+
+    period = 2_000_000
+    t0 = time.monotonic_ns() - period  # deadline 1 is now
+    deadline = t0 + period
+    ends = {"t": 0}
+
+    def cycle_end() -> int:  # the cycle of every deadline ends 0.9 ms after it
+        now = time.monotonic_ns()
+        d = now - (now - t0) % period
+        return d + 900_000 if now >= d + 900_000 else d - period + 900_000
+
+    got = []
+    for _ in range(20):
+        wait_for_gap(t0, period, 300_000, 300_000, cycle_end)
+        got.append((time.monotonic_ns() - t0) % period)
+        time.sleep(0.0015 * random.random())
+    assert all(900_000 <= x <= 1_700_000 + 100_000 for x in got), got
+    # a loop that never ends its cycle does not stall the waiter beyond two periods
+    start = time.monotonic_ns()
+    wait_for_gap(deadline, period, 300_000, 300_000, lambda: ends["t"])
+    assert time.monotonic_ns() - start < 3 * period + 2_000_000

@@ -10,7 +10,8 @@ Three figures, each the median over ``--repeat`` runs:
 * load: rig.replay.load_replay_log (rig.logread's fast reader by default: it walks the
   MCAP records with struct, decompresses and CRC-checks each chunk, skips the messages
   of channels replay does not need, CAN frames included, without decoding them, and
-  reads the needed fields of the five controller channels column by column);
+  decodes the five controller channels' messages with orjson, then reads the needed
+  fields column by column);
   ``--reader mcap`` loads through the mcap library's StreamReader and json instead;
 * end to end: load plus re-run, in process.
 

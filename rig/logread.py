@@ -17,7 +17,6 @@ import dataclasses
 import json
 import math
 import mmap
-import re
 import struct
 import zlib
 from collections.abc import Callable, Collection, Iterator, Mapping, Sequence
@@ -28,6 +27,7 @@ from typing import Any
 
 import numpy as np
 import numpy.typing as npt
+import orjson
 from mcap import stream_reader as _mcap_stream
 from mcap.data_stream import ReadDataStream
 from mcap.exceptions import RecordLengthLimitExceeded, UnsupportedCompressionError
@@ -758,11 +758,8 @@ def _decode_fast(
     columns: dict[str, TopicColumns] = {}
     for t, fields in cols.items():
         lts, datas = scan.sinks[t]
-        got = None
-        if encoding.get(t) == "json":
-            ch = _channel_of(scan, t)
-            got = _fast_columns(datas, scan.channel_info(ch).fields, fields)
-        if got is None:  # not the recorder's compact layout: decode message by message
+        got = _orjson_columns(datas, fields) if encoding.get(t) == "json" else None
+        if got is None:  # not json, or not for orjson: decode message by message with json
             ch = _channel_of(scan, t)
             msgs = [
                 LogMessage(t, lt, _decode(d, ch, scan.path))
@@ -790,67 +787,40 @@ def _channel_of(scan: _Scan, topic: str) -> Any:
     return None  # no channel: no message either
 
 
-# A JSON value as the recorder writes it: a number (JSON grammar; no "-0", whose
-# json value is the int 0; integer parts of at most 640 digits, Python's smallest
-# int_max_str_digits), null, true, false, or a plain ASCII string without escapes.
-_NUM = rb"(?:-?[1-9][0-9]{0,639}+|-?0(?=[.eE])|0)(?:\.[0-9]++)?+(?:[eE][+-]?+[0-9]++)?+"
-_VALUE = rb"(?>" + _NUM + rb"|null|true|false|\"[\x20\x21\x23-\x5b\x5d-\x7e]*+\")"
-_FLOAT_TOKEN = rb"(" + _NUM + rb"|null)"
-_BOOL_TOKEN = rb"(true|false|null)"
-_PLAIN_KEY = re.compile(r"[A-Za-z0-9_.\-/ ]+")
-_BOOL = {b"true": True, b"false": False, b"null": False}
-_column_patterns: dict[tuple[tuple[str, ...], tuple[tuple[str, str], ...]], Any] = {}
-
-
-def _fast_columns(
-    datas: list[bytes], layout: Sequence[str], fields: Mapping[str, str]
+def _orjson_columns(
+    datas: list[bytes], fields: Mapping[str, str]
 ) -> dict[str, npt.NDArray[Any]] | None:
-    """The fields of messages written as the recorder writes them, without json.
+    """The fields of json messages decoded with orjson, as :func:`_columns_of` gives
+    them from the json-decoded messages; None when a message is not what orjson
+    decodes exactly as json does (then json decodes message by message).
 
-    Every message must be exactly ``{"k1":v1,"k2":v2,...}`` with the keys of ``layout``
-    in that order and no white space (rig/recorder.py's compact encoder); the values
-    of the fields asked for must be numbers or null (kind float) or true, false or
-    null (kind bool). Such a message is valid JSON whose object has these values, so
-    the columns equal :func:`_columns_of` on the json-decoded messages: a number's
-    float() is the float() of its json value. None when any message is different.
+    orjson (a strict RFC 8259 parser) decodes every text it accepts to the object json
+    gives, with one difference: an integer beyond 64 bits comes out as the nearest
+    float instead of an int. The columns are float() and bool() of the values, and
+    float(int) rounds to that same nearest float (tests/test_logread_orjson.py checks
+    it), bool is the same for both; an integer so long that orjson refuses it, a NaN
+    or Infinity literal, a lone surrogate, another encoding than UTF-8: orjson raises
+    and json takes over. So does a value float() refuses, whose error json's path
+    reports.
     """
-    if not datas or len(set(layout)) != len(layout) or not all(f in layout for f in fields):
-        return (
-            None
-            if datas
-            else {
-                f: np.zeros(0, dtype=bool if k == "bool" else np.float64) for f, k in fields.items()
-            }
-        )
-    if not all(_PLAIN_KEY.fullmatch(k) for k in layout):
+    loads = orjson.loads
+    try:
+        objs = [loads(d) for d in datas]
+    except orjson.JSONDecodeError:
         return None
-    key = (tuple(layout), tuple(fields.items()))
-    pattern = _column_patterns.get(key)
-    if pattern is None:
-        parts = []
-        for i, k in enumerate(layout):
-            lead = (b"\\{" if i == 0 else b",") + re.escape(f'"{k}":'.encode())
-            kind = fields.get(k)
-            parts.append(
-                lead + (_VALUE if kind is None else _BOOL_TOKEN if kind == "bool" else _FLOAT_TOKEN)
-            )
-        pattern = re.compile(rb"^" + b"".join(parts) + rb"\}$", re.MULTILINE)
-        _column_patterns[key] = pattern
-    blob = b"\n".join(datas)
-    if blob.count(b"\n") != len(datas) - 1:
-        return None  # a message with a newline: lines would not be messages
-    rows = pattern.findall(blob)
-    if len(rows) != len(datas):  # at most one match per line, so every line matched
+    if not all(type(o) is dict for o in objs):
         return None
-    asked = [k for k in layout if k in fields]
-    tokens = [list(c) for c in zip(*rows, strict=True)] if len(asked) > 1 else [rows]
     out: dict[str, npt.NDArray[Any]] = {}
-    for k, col in zip(asked, tokens, strict=True):
-        if fields[k] == "bool":
-            out[k] = np.asarray([_BOOL[t] for t in col], dtype=bool)
-        else:
-            text = b",".join(col).replace(b"null", b"nan")
-            out[k] = np.asarray(list(map(float, text.split(b","))), dtype=np.float64)
+    nan = math.nan
+    try:
+        for f, kind in fields.items():
+            got = [o.get(f) for o in objs]
+            if kind == "bool":
+                out[f] = np.asarray([bool(v) for v in got], dtype=bool)
+            else:
+                out[f] = np.asarray([nan if v is None else float(v) for v in got], dtype=np.float64)
+    except (TypeError, ValueError):
+        return None
     return out
 
 

@@ -84,7 +84,7 @@ def _small(path: Path, n: int = 300, compression: str = "zstd") -> None:
 
 def test_reference_log_reads_the_same(monkeypatch: pytest.MonkeyPatch) -> None:
     def no_json_columns(*args: Any) -> None:
-        raise AssertionError("the compact column decoder was not used")
+        raise AssertionError("the orjson column decoder was not used")
 
     with monkeypatch.context() as m:
         m.setattr(logread, "_columns_of", no_json_columns)

@@ -68,6 +68,7 @@ class CanLink:
         self.tx_frames: tuple[FrameCodec, ...] = tuple(codec.frame(n) for n in tx)
         self._factory = bus_factory
         self.bus: can.BusABC | None = None
+        self._batching = False
         self.receivers: dict[int, E2EReceiver] = {}
         for f in self.rx_frames:
             if f.cycle_time is None:
@@ -203,6 +204,31 @@ class CanLink:
             return False
         except can.CanError:
             self.tx_errors += 1
+            return False
+        return True
+
+    def begin_batch(self) -> None:
+        """Collect the frames sent until :meth:`end_batch` into one transport message,
+        where the bus can (zenoh: :meth:`drivers.zenoh_can.ZenohBus.cork`) and
+        ``[bus] tx_batch`` allows it; elsewhere (SocketCAN) frames go out one by one."""
+        cork = getattr(self.bus, "cork", None) if self.cfg.tx_batch else None
+        if cork is not None:
+            cork()
+            self._batching = True
+
+    def end_batch(self) -> bool:
+        """Send the batch; a failure counts each of its frames as a transmit error."""
+        if not self._batching:
+            return True
+        self._batching = False
+        bus = self.bus
+        if bus is None:
+            return False
+        n = getattr(bus, "corked_frames", 0)
+        try:
+            bus.uncork()  # type: ignore[attr-defined]
+        except (can.CanError, OSError):
+            self.tx_errors += max(1, n)
             return False
         return True
 

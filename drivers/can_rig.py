@@ -375,6 +375,8 @@ class RigCanInterface(HardwareInterface[TorqueCommand]):
             self.cmd_clamped += 1
             tf = lim if tf > lim else (-lim if tf < -lim else tf)
             tr = lim if tr > lim else (-lim if tr < -lim else tr)
+        link = self.link
+        link.begin_batch()
         if not self._send_torque(tf, tr):
             status = ReturnType.ERROR
         if t >= self._next_hb - 0.5 * dt:  # due within half a step counts as due now
@@ -382,6 +384,8 @@ class RigCanInterface(HardwareInterface[TorqueCommand]):
             self._next_hb = nxt if nxt > t else t + self.heartbeat_period
             if not self._send_heartbeat():
                 status = ReturnType.ERROR
+        if not link.end_batch():
+            status = ReturnType.ERROR
         return status
 
     # -- monitoring ----------------------------------------------------------------------

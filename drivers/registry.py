@@ -59,6 +59,9 @@ class BusConfig:
     data_bitrate: int = bounded(gt=0, le=12_000_000, unit="bit/s", default=5_000_000)
     dbc: str = bounded(default="rig.dbc")
     rx_queue_size: int = bounded(ge=16, le=1_000_000, default=4096)
+    tx_batch: bool = bounded(default=True)
+    """Send each cycle's frames as one transport message where the transport can
+    (zenoh); SocketCAN sends frame by frame either way."""
     e2e: E2EConfig = dataclasses.field(default_factory=E2EConfig)
     zenoh: ZenohSessionConfig = dataclasses.field(default_factory=ZenohSessionConfig)
 

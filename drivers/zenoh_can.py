@@ -15,6 +15,15 @@ timestamp [s, wall clock ``time.time()`` at the sender], arbitration id, flags (
 extended id, 1 remote, 2 error frame, 3 FD, 4 bit-rate switch, 5 error-state
 indicator), DLC in bytes; then the data bytes. 22 bytes of header.
 
+Batches: between :meth:`ZenohBus.cork` and :meth:`ZenohBus.uncork` the frames sent are
+packed into one sample on ``rig/canb/<channel>``, published at ``uncork``: a cycle's
+frames then cost one zenoh put instead of one each (the plant simulator sends eight
+frames every 10 ms; eight puts took 0.7 ms of its 1 ms period, and a put that waited
+for the GIL could stretch that to several ms). Batch payload: ``<Q H`` = sender id,
+number of frames; then per frame ``<d I B B`` = timestamp, arbitration id, flags, DLC,
+and the data bytes. A receiver takes the frames of a batch in order, as if they had
+arrived one by one.
+
 Semantics: a bus does not receive its own frames (the sender id is compared); received
 samples wait in a bounded zenoh ring channel (``zenoh.handlers.RingChannel``: when it is
 full the oldest sample is dropped, which the receiver's E2E sequence check counts as lost
@@ -28,6 +37,7 @@ sender's timestamp (the instant it went on the "bus"). ``can_filters`` are appli
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import os
 import struct
@@ -43,7 +53,12 @@ from drivers.zenoh_session import ZenohSessionConfig, open_session
 from rig.errors import RigError
 
 KEY_PREFIX = "rig/can"
+BATCH_PREFIX = "rig/canb"
 HEADER = struct.Struct("<QdIBB")
+BATCH_HEADER = struct.Struct("<QH")
+BATCH_ITEM = struct.Struct("<dIBB")
+MAX_BATCH = 0xFFFF
+"""Most frames in one batch sample (the count is 16 bits); more are sent at once."""
 F_EXTENDED = 0x01
 F_REMOTE = 0x02
 F_ERROR = 0x04
@@ -63,9 +78,8 @@ def frame_key(channel: str, arbitration_id: int, extended: bool, error: bool = F
     )
 
 
-def pack_frame(sender: int, msg: can.Message) -> bytes:
-    """The zenoh payload of ``msg`` (see the module docstring)."""
-    flags = (
+def _flags(msg: can.Message) -> int:
+    return (
         (F_EXTENDED if msg.is_extended_id else 0)
         | (F_REMOTE if msg.is_remote_frame else 0)
         | (F_ERROR if msg.is_error_frame else 0)
@@ -73,19 +87,18 @@ def pack_frame(sender: int, msg: can.Message) -> bytes:
         | (F_BRS if msg.bitrate_switch else 0)
         | (F_ESI if msg.error_state_indicator else 0)
     )
+
+
+def pack_frame(sender: int, msg: can.Message) -> bytes:
+    """The zenoh payload of ``msg`` (see the module docstring)."""
     stamp = msg.timestamp if msg.timestamp else time.time()
-    return HEADER.pack(sender, stamp, msg.arbitration_id, flags, msg.dlc) + bytes(msg.data)
+    return HEADER.pack(sender, stamp, msg.arbitration_id, _flags(msg), msg.dlc) + bytes(msg.data)
 
 
-def unpack_frame(payload: bytes, channel: str) -> tuple[int, can.Message]:
-    """(sender id, message) from a zenoh payload; ValueError if malformed."""
-    if len(payload) < HEADER.size:
-        raise ValueError(f"zenoh CAN payload of {len(payload)} bytes is too short")
-    sender, stamp, arb, flags, dlc = HEADER.unpack_from(payload)
-    data = payload[HEADER.size :]
-    if len(data) != dlc and not flags & F_REMOTE:
-        raise ValueError(f"zenoh CAN payload: DLC {dlc} but {len(data)} data bytes")
-    msg = can.Message(
+def _message(
+    stamp: float, arb: int, flags: int, dlc: int, data: bytes, channel: str
+) -> can.Message:
+    return can.Message(
         timestamp=stamp,
         arbitration_id=arb,
         is_extended_id=bool(flags & F_EXTENDED),
@@ -100,7 +113,39 @@ def unpack_frame(payload: bytes, channel: str) -> tuple[int, can.Message]:
         is_rx=True,
         check=False,
     )
-    return sender, msg
+
+
+def unpack_batch(payload: bytes, channel: str) -> tuple[int, list[can.Message]]:
+    """(sender id, messages) from a batch payload; ValueError if malformed."""
+    if len(payload) < BATCH_HEADER.size:
+        raise ValueError(f"zenoh CAN batch of {len(payload)} bytes is too short")
+    sender, n = BATCH_HEADER.unpack_from(payload)
+    off = BATCH_HEADER.size
+    out: list[can.Message] = []
+    for i in range(n):
+        if off + BATCH_ITEM.size > len(payload):
+            raise ValueError(f"zenoh CAN batch: frame {i + 1} of {n} is cut off")
+        stamp, arb, flags, dlc = BATCH_ITEM.unpack_from(payload, off)
+        off += BATCH_ITEM.size
+        size = 0 if flags & F_REMOTE else dlc
+        if off + size > len(payload):
+            raise ValueError(f"zenoh CAN batch: data of frame {i + 1} of {n} is cut off")
+        out.append(_message(stamp, arb, flags, dlc, payload[off : off + size], channel))
+        off += size
+    if off != len(payload):
+        raise ValueError(f"zenoh CAN batch: {len(payload) - off} bytes after {n} frames")
+    return sender, out
+
+
+def unpack_frame(payload: bytes, channel: str) -> tuple[int, can.Message]:
+    """(sender id, message) from a zenoh payload; ValueError if malformed."""
+    if len(payload) < HEADER.size:
+        raise ValueError(f"zenoh CAN payload of {len(payload)} bytes is too short")
+    sender, stamp, arb, flags, dlc = HEADER.unpack_from(payload)
+    data = payload[HEADER.size :]
+    if len(data) != dlc and not flags & F_REMOTE:
+        raise ValueError(f"zenoh CAN payload: DLC {dlc} but {len(data)} data bytes")
+    return sender, _message(stamp, arb, flags, dlc, data, channel)
 
 
 def _as_tuple(value: object, name: str) -> tuple[str, ...]:
@@ -152,6 +197,10 @@ class ZenohBus(can.BusABC):
         self._can_protocol = can.CanProtocol.CAN_FD if fd else can.CanProtocol.CAN_20
         self._sender = int.from_bytes(os.urandom(8), "little")
         self._publishers: dict[str, Any] = {}
+        self._corked = False
+        self._batch = bytearray()
+        self._batch_n = 0
+        self._pending: collections.deque[can.Message] = collections.deque()
         self._flt: tuple[tuple[int, int, bool | None], ...] | None = None
         self.rx_malformed = 0
         """Payloads on the channel's keys that were not valid frames."""
@@ -177,6 +226,10 @@ class ZenohBus(can.BusABC):
             self._subscriber = session.declare_subscriber(
                 f"{KEY_PREFIX}/{self.channel}/**", zenoh.handlers.RingChannel(rx_queue_size)
             )
+            self._batch_subscriber = session.declare_subscriber(
+                f"{BATCH_PREFIX}/{self.channel}",
+                zenoh.handlers.RingChannel(max(16, rx_queue_size // 4)),
+            )
         except Exception as exc:
             if self._owns_session:
                 session.close()
@@ -194,6 +247,19 @@ class ZenohBus(can.BusABC):
             return None
         if sender == self._sender:
             return None
+        return self._passes(msg)
+
+    def _take_batch(self, sample: Any) -> None:
+        """Decode a batch sample into the pending frames (ours and malformed ones not)."""
+        try:
+            sender, msgs = unpack_batch(sample.payload.to_bytes(), self.channel)
+        except (ValueError, struct.error):
+            self.rx_malformed += 1
+            return
+        if sender != self._sender:
+            self._pending.extend(msgs)
+
+    def _passes(self, msg: can.Message) -> can.Message | None:
         flt = self._flt
         if flt is not None and not msg.is_error_frame:
             arb, ext = msg.arbitration_id, msg.is_extended_id
@@ -206,8 +272,19 @@ class ZenohBus(can.BusABC):
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         try_recv = self._subscriber.try_recv
+        try_batch = self._batch_subscriber.try_recv
+        pending = self._pending
         deadline = None if timeout is None else time.monotonic() + timeout
         while True:
+            while True:
+                while pending:
+                    msg = self._passes(pending.popleft())
+                    if msg is not None:
+                        return msg, True
+                batch = try_batch()
+                if batch is None:
+                    break
+                self._take_batch(batch)
             sample = try_recv()
             while sample is not None:
                 msg = self._take(sample)
@@ -231,10 +308,23 @@ class ZenohBus(can.BusABC):
     # -- transmit ------------------------------------------------------------------------
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        """Publish ``msg``; a zenoh failure raises ``can.CanOperationError``."""
+        """Publish ``msg`` (or, corked, add it to the batch); a zenoh failure raises
+        ``can.CanOperationError``."""
         if self._is_shutdown:
             raise can.CanOperationError("zenoh bus is shut down")
+        if self._corked:
+            stamp = msg.timestamp if msg.timestamp else time.time()
+            self._batch += BATCH_ITEM.pack(stamp, msg.arbitration_id, _flags(msg), msg.dlc)
+            self._batch += msg.data
+            self._batch_n += 1
+            if self._batch_n == MAX_BATCH:
+                self.uncork()
+                self.cork()
+            return
         key = frame_key(self.channel, msg.arbitration_id, msg.is_extended_id, msg.is_error_frame)
+        self._put(key, pack_frame(self._sender, msg))
+
+    def _put(self, key: str, payload: bytes) -> None:
         pub = self._publishers.get(key)
         try:
             if pub is None:
@@ -245,9 +335,35 @@ class ZenohBus(can.BusABC):
                     express=True,
                 )
                 self._publishers[key] = pub
-            pub.put(pack_frame(self._sender, msg))
+            pub.put(payload)
         except Exception as exc:  # zenoh.ZError
             raise can.CanOperationError(f"zenoh bus: put on {key} failed: {exc}") from exc
+
+    def cork(self) -> None:
+        """Collect the frames sent from now on into one batch (see the module docstring)."""
+        if not self._corked:
+            self._corked = True
+            self._batch[:] = bytes(BATCH_HEADER.size)
+            self._batch_n = 0
+
+    @property
+    def corked_frames(self) -> int:
+        """Frames collected since :meth:`cork` and not yet published."""
+        return self._batch_n if self._corked else 0
+
+    def uncork(self) -> int:
+        """Publish the batch collected since :meth:`cork` as one sample; returns the
+        number of frames in it (0: nothing was sent, nothing published). A zenoh
+        failure raises ``can.CanOperationError``: then none of them went out."""
+        if not self._corked:
+            return 0
+        self._corked = False
+        n = self._batch_n
+        if n == 0:
+            return 0
+        BATCH_HEADER.pack_into(self._batch, 0, self._sender, n)
+        self._put(f"{BATCH_PREFIX}/{self.channel}", bytes(self._batch))
+        return n
 
     def flush_tx_buffer(self) -> None:
         """Nothing is buffered on the transmit side (express publishers)."""
@@ -263,6 +379,8 @@ class ZenohBus(can.BusABC):
         self._publishers.clear()
         with contextlib.suppress(Exception):
             self._subscriber.undeclare()
+        with contextlib.suppress(Exception):
+            self._batch_subscriber.undeclare()
         if self._owns_session:
             with contextlib.suppress(Exception):
                 self._session.close()

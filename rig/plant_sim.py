@@ -885,6 +885,8 @@ class PlantSimulator:
         out = self.laser_out
         ls = self.laser_state
         sent_f = sent_r = False
+        link = iface.link
+        link.begin_batch()  # one zenoh message for the cycle's frames (drivers/can_link.py)
         if due("LASER_F", t, dt) and drop[_I_LASER_F] <= t:
             sent_f = iface.send_laser("f", out[0], out[1], ls[0])
         if due("LASER_R", t, dt) and drop[_I_LASER_R] <= t:
@@ -911,6 +913,7 @@ class PlantSimulator:
         if self._pending_bus_off:
             iface.send_error_frame(bus_off=True)
             self._pending_bus_off = False
+        link.end_batch()
         rec = self.recorder
         if rec.recording:
             t_ns = self._t_ns

@@ -15,7 +15,16 @@ import pytest
 from drivers.can_plant import PlantCanInterface
 from drivers.can_rig import RigCanInterface
 from drivers.registry import BusConfig, load_bus_config, open_bus
-from drivers.zenoh_can import HEADER, ZenohBus, frame_key, pack_frame, unpack_frame
+from drivers.zenoh_can import (
+    BATCH_HEADER,
+    BATCH_ITEM,
+    HEADER,
+    ZenohBus,
+    frame_key,
+    pack_frame,
+    unpack_batch,
+    unpack_frame,
+)
 from drivers.zenoh_session import ZenohSessionConfig
 from rig.config import from_table
 from rig.errors import ConfigError
@@ -115,6 +124,62 @@ def test_error_frames_travel(two_buses: Any) -> None:
     a.send(can.Message(arbitration_id=0x40, is_error_frame=True, dlc=8, data=bytes(8)))
     m = b.recv(timeout=2.0)
     assert m is not None and m.is_error_frame and m.arbitration_id == 0x40
+
+
+def test_a_corked_batch_arrives_as_its_frames_in_order(two_buses: Any) -> None:
+    """cork/uncork: one zenoh sample, the receiver sees every frame in order, filters
+    apply to each, the sender sees none of its own; a frame sent singly still works."""
+    a, b = two_buses
+    a.cork()
+    for i in range(6):
+        a.send(can.Message(arbitration_id=0x100 + i, data=bytes([i, 0xAA]), is_extended_id=False))
+    a.send(can.Message(arbitration_id=0x300, data=b"\x09", is_extended_id=False))  # filtered
+    a.send(can.Message(arbitration_id=0x40, is_error_frame=True, dlc=8, data=bytes(8)))
+    assert a.corked_frames == 8
+    assert a.uncork() == 8 and a.corked_frames == 0
+    a.send(can.Message(arbitration_id=0x10E, data=b"\x0e", is_extended_id=False))  # single
+    got = []
+    deadline = time.monotonic() + 3.0
+    while len(got) < 8 and time.monotonic() < deadline:
+        m = b.recv(timeout=0.05)
+        if m is not None and m.arbitration_id != 0x10F:  # not the fixture's link probe
+            got.append(m)
+    assert [(m.arbitration_id, bytes(m.data)) for m in got[:6]] == [
+        (0x100 + i, bytes([i, 0xAA])) for i in range(6)
+    ]
+    assert got[6].is_error_frame  # error frames pass any filter, as on SocketCAN
+    assert got[7].arbitration_id == 0x10E
+    assert a.recv(timeout=0.2) is None  # its own batch is not echoed
+    assert a.uncork() == 0  # not corked: nothing to publish
+
+
+def test_batch_payload_round_trip_and_malformed_batches() -> None:
+    msgs = [
+        can.Message(arbitration_id=0x1ABCDE, is_extended_id=True, data=b"xyz", timestamp=5.5),
+        can.Message(arbitration_id=0x7, is_extended_id=False, data=b"", timestamp=6.0),
+        can.Message(arbitration_id=0x8, is_extended_id=False, is_fd=True, data=bytes(12)),
+    ]
+    payload = BATCH_HEADER.pack(7, 3) + b"".join(
+        BATCH_ITEM.pack(
+            m.timestamp,
+            m.arbitration_id,
+            (1 if m.is_extended_id else 0) | (8 if m.is_fd else 0),
+            m.dlc,
+        )
+        + bytes(m.data)
+        for m in msgs
+    )
+    sender, back = unpack_batch(payload, "c")
+    assert sender == 7 and [bytes(m.data) for m in back] == [b"xyz", b"", bytes(12)]
+    assert back[0].is_extended_id and back[0].timestamp == 5.5 and back[2].is_fd
+    for bad in (
+        payload[:-1],
+        payload + b"\x00",
+        payload[:5],
+        BATCH_HEADER.pack(7, 4) + payload[10:],
+    ):
+        with pytest.raises(ValueError):
+            unpack_batch(bad, "c")
 
 
 def test_payload_format_round_trip() -> None:

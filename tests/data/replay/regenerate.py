@@ -98,7 +98,7 @@ def record(work: Path) -> Path:
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=work,
     )
     plant = subprocess.Popen(
-        [*rig, "plant", "--quiet",
+        [*rig, "plant", "--quiet", "--no-record",
          "--set", f'bus.channel="{channel}"',
          "--set", f"bus.zenoh.listen={listen_bus}",
          "--set", f'plant_sim.command.zenoh.listen=["tcp/127.0.0.1:{cmd_port}"]'],

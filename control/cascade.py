@@ -210,12 +210,13 @@ RESET_BRIDGE = BridgeState(0.0, 0.0, 0.0, False, False)
 
 # The hot path builds its frozen results without their dataclass __init__, which sets
 # each field through object.__setattr__ (about 0.65 us for a BridgeState; the seven
-# result objects were most of the 6 us of a step): it fills a plain builder object with the same slots (a specialised
-# attribute store each) and then assigns the frozen class to it, which CPython allows
-# between classes of identical layout (and checks: a layout mismatch raises TypeError).
-# The result is an ordinary instance of the frozen class, equal to and indistinguishable
-# from one built by its constructor. tests/test_cascade_exact.py holds the outputs to
-# the constructor-built implementation bit for bit.
+# result objects were most of the 6 us of a step): it fills a plain builder object with
+# the same slots (a specialised attribute store each) and then assigns the frozen class
+# to it, which CPython allows between classes of identical layout (and checks: a layout
+# mismatch raises TypeError). The result is an ordinary instance of the frozen class,
+# equal to and indistinguishable from one built by its constructor.
+# tests/test_cascade_exact.py holds the outputs to the constructor-built implementation
+# bit for bit.
 class _StateBuilder:
     __slots__ = BridgeState.__slots__
     integrator: float

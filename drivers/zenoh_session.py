@@ -31,6 +31,10 @@ class ZenohSessionConfig:
     listen / connect: zenoh endpoints, e.g. "tcp/127.0.0.1:7460".
     multicast_scouting: discover peers by UDP multicast (off on a shared machine).
     gossip_scouting: let peers tell each other about further peers (relaying discovery).
+    tx_queue_size: batches each of zenoh's data_high and data transmit queues holds
+        (zenoh's default is 2).
+    drop_wait_s: how long a put with congestion control DROP waits for room in a full
+        transmit queue before it drops the message [s] (zenoh's default is 1 ms).
     """
 
     mode: str = bounded(choices=("peer", "client"), default="peer")
@@ -38,6 +42,8 @@ class ZenohSessionConfig:
     connect: tuple[str, ...] = bounded(default=())
     multicast_scouting: bool = bounded(default=False)
     gossip_scouting: bool = bounded(default=False)
+    tx_queue_size: int = bounded(ge=1, le=1024, default=16)
+    drop_wait_s: float = bounded(ge=0.0, le=1.0, unit="s", default=5e-5)
 
     def __post_init__(self) -> None:
         for ep in (*self.listen, *self.connect):
@@ -59,6 +65,8 @@ class ZenohSessionConfig:
             connect=self.listen + self.connect if self.mode == "peer" else self.connect,
             multicast_scouting=self.multicast_scouting,
             gossip_scouting=self.gossip_scouting,
+            tx_queue_size=self.tx_queue_size,
+            drop_wait_s=self.drop_wait_s,
         )
 
 
@@ -70,6 +78,12 @@ def make_config(cfg: ZenohSessionConfig) -> Any:
     conf.insert_json5("scouting/gossip/enabled", json.dumps(cfg.gossip_scouting))
     conf.insert_json5("listen/endpoints", json.dumps(list(cfg.listen)))
     conf.insert_json5("connect/endpoints", json.dumps(list(cfg.connect)))
+    for prio in ("data_high", "data"):
+        conf.insert_json5(f"transport/link/tx/queue/size/{prio}", json.dumps(cfg.tx_queue_size))
+    conf.insert_json5(
+        "transport/link/tx/queue/congestion_control/drop/wait_before_drop",
+        json.dumps(round(cfg.drop_wait_s * 1e6)),
+    )
     return conf
 
 

@@ -307,3 +307,20 @@ def test_default_bus_config_and_registry() -> None:
         assert bus.protocol == can.CanProtocol.CAN_20
     finally:
         bus.shutdown()
+
+
+def test_session_config_sets_the_transmit_queue_and_the_drop_wait() -> None:
+    import json
+
+    from drivers.zenoh_session import make_config
+
+    q = json.loads(
+        make_config(ZenohSessionConfig(tx_queue_size=8, drop_wait_s=1e-4)).get_json(
+            "transport/link/tx/queue"
+        )
+    )
+    assert q["size"]["data_high"] == 8 and q["size"]["data"] == 8
+    assert q["congestion_control"]["drop"]["wait_before_drop"] == 100
+    assert ZenohSessionConfig().mirrored().tx_queue_size == ZenohSessionConfig().tx_queue_size
+    with pytest.raises(ConfigError, match="tx_queue_size"):
+        from_table(ZenohSessionConfig, {"tx_queue_size": 0}, "t")

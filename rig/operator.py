@@ -41,6 +41,7 @@ from typing import Any
 from drivers.zenoh_session import ZenohSessionConfig, open_session
 from rig.daemon import Daemon, LoopCommand, OperatorConfig
 from rig.errors import OperationError, RigError
+from rig.rt import set_helper_rt
 from rig.safety import Request, State
 
 LOOP_COMMANDS: Mapping[str, Request] = {
@@ -150,8 +151,9 @@ def parse_arguments(text: str) -> dict[str, Any]:
 class _Pending:
     __slots__ = ("arguments", "cmd", "deadline", "name", "query")
 
-    def __init__(self, query: Any, name: str, arguments: str, cmd: LoopCommand,
-                 deadline: float) -> None:
+    def __init__(
+        self, query: Any, name: str, arguments: str, cmd: LoopCommand, deadline: float
+    ) -> None:
         self.query = query
         self.name = name
         self.arguments = arguments
@@ -196,8 +198,15 @@ class OperatorInterface:
             self._cmd_q = s.declare_queryable(cfg.key("cmd/*"))
             self._status_q = s.declare_queryable(cfg.key("status"))
             self._decls += [self._cmd_q, self._status_q]
-            for name in ("telemetry/state", "telemetry/loop", "telemetry/recorder",
-                         "telemetry/bus", "events/transition", "events/warning", "heartbeat"):
+            for name in (
+                "telemetry/state",
+                "telemetry/loop",
+                "telemetry/recorder",
+                "telemetry/bus",
+                "events/transition",
+                "events/warning",
+                "heartbeat",
+            ):
                 pub = s.declare_publisher(cfg.key(name))
                 self._pubs[name] = pub
                 self._decls.append(pub)
@@ -223,8 +232,12 @@ class OperatorInterface:
         try:
             for p in self._pending:
                 p.cmd.cancelled = True
-                self._reply(p.query, Answer(p.name, False, "the daemon is shutting down",
-                                            self.daemon.state().name, {}))
+                self._reply(
+                    p.query,
+                    Answer(
+                        p.name, False, "the daemon is shutting down", self.daemon.state().name, {}
+                    ),
+                )
             self._pending.clear()
             for d in reversed(self._decls):
                 try:
@@ -237,6 +250,11 @@ class OperatorInterface:
 
     # -- the thread ---------------------------------------------------------------------
     def _run(self) -> None:
+        d = self.daemon
+        if d.loop.apply_rt:
+            r = set_helper_rt(d.config.loop, "operator thread")
+            if r is not None:
+                d.events.append(f"rt: {r}")
         cfg = self.cfg
         tel_period = 1.0 / cfg.telemetry_rate_hz
         now = time.monotonic()
@@ -252,8 +270,9 @@ class OperatorInterface:
                 self._watch_recorder()
                 if now >= next_tel:
                     self._publish("telemetry/state", self.daemon.telemetry())
-                    next_tel = next_tel + tel_period if now - next_tel < tel_period else (
-                        now + tel_period)
+                    next_tel = (
+                        next_tel + tel_period if now - next_tel < tel_period else (now + tel_period)
+                    )
                 if now >= next_hb:
                     self._heartbeat()
                     next_hb = now + cfg.heartbeat_period_s
@@ -356,21 +375,26 @@ class OperatorInterface:
             return
         if name in LOOP_COMMANDS:
             if not d.loop_alive:
-                self._reply(query, Answer(name, False, "the control loop is not running",
-                                          d.state().name, {}))
+                self._reply(
+                    query,
+                    Answer(name, False, "the control loop is not running", d.state().name, {}),
+                )
                 return
             cmd = d.submit(LOOP_COMMANDS[name])
-            self._pending.append(
-                _Pending(query, name, text, cmd, now + self.cfg.command_timeout_s)
-            )
+            self._pending.append(_Pending(query, name, text, cmd, now + self.cfg.command_timeout_s))
             return
         if name == "ref":
             answer = self._ref(args)
         elif name == "record":
             answer = self._record(args)
         else:
-            answer = Answer(name, False, f"unknown command {name!r}; known: "
-                            f"{', '.join(COMMANDS)}", d.state().name, {})
+            answer = Answer(
+                name,
+                False,
+                f"unknown command {name!r}; known: {', '.join(COMMANDS)}",
+                d.state().name,
+                {},
+            )
         self._reply(query, answer, text)
 
     def _answer_pending(self, now: float) -> None:
@@ -381,17 +405,30 @@ class OperatorInterface:
             result = p.cmd.result
             if result is not None:
                 state = p.cmd.state
-                self._reply(p.query, Answer(
-                    p.name, result.accepted,
-                    result.reason if not result.accepted or result.reason else "ok",
-                    state.name if state is not None else self.daemon.state().name, {}),
-                    p.arguments)
+                self._reply(
+                    p.query,
+                    Answer(
+                        p.name,
+                        result.accepted,
+                        result.reason if not result.accepted or result.reason else "ok",
+                        state.name if state is not None else self.daemon.state().name,
+                        {},
+                    ),
+                    p.arguments,
+                )
             elif now >= p.deadline:
                 p.cmd.cancelled = True
-                self._reply(p.query, Answer(
-                    p.name, False,
-                    f"no decision from the control loop within {self.cfg.command_timeout_s} s",
-                    self.daemon.state().name, {}), p.arguments)
+                self._reply(
+                    p.query,
+                    Answer(
+                        p.name,
+                        False,
+                        f"no decision from the control loop within {self.cfg.command_timeout_s} s",
+                        self.daemon.state().name,
+                        {},
+                    ),
+                    p.arguments,
+                )
             else:
                 keep.append(p)
         self._pending = keep
@@ -400,12 +437,20 @@ class OperatorInterface:
         d = self.daemon
         unknown = sorted(set(args) - {"y", "bridge", "relative"})
         if unknown or "y" not in args:
-            return Answer("ref", False, 'expected arguments {"y": metres, "bridge": '
-                          '"f"|"r"|"both", "relative": false}'
-                          + (f"; unknown: {', '.join(unknown)}" if unknown else ""),
-                          d.state().name, {})
+            return Answer(
+                "ref",
+                False,
+                'expected arguments {"y": metres, "bridge": '
+                '"f"|"r"|"both", "relative": false}'
+                + (f"; unknown: {', '.join(unknown)}" if unknown else ""),
+                d.state().name,
+                {},
+            )
         ok, reason, new = check_reference(
-            self.cfg, d.reference_target, str(args.get("bridge", "both")), args["y"],
+            self.cfg,
+            d.reference_target,
+            str(args.get("bridge", "both")),
+            args["y"],
             bool(args.get("relative", False)),
         )
         if ok:
@@ -413,8 +458,7 @@ class OperatorInterface:
             state = d.state()
             if state is not State.RUNNING:
                 reason += f" (state {state.name}: no torque until enabled)"
-        return Answer("ref", ok, reason, d.state().name,
-                      {"y_ref_f": new[0], "y_ref_r": new[1]})
+        return Answer("ref", ok, reason, d.state().name, {"y_ref_f": new[0], "y_ref_r": new[1]})
 
     def _record(self, args: Mapping[str, Any]) -> Answer:
         d = self.daemon
@@ -434,20 +478,24 @@ class OperatorInterface:
             if not rec.recording:
                 st = rec.status()
                 why = f": {st.error}" if st.error else ""
-                return Answer("record", False, f"not recording (recorder {st.state}{why})",
-                              state, {})
+                return Answer(
+                    "record", False, f"not recording (recorder {st.state}{why})", state, {}
+                )
             try:
                 st = rec.stop()
             except OperationError as exc:
                 return Answer("record", False, str(exc), state, {})
             return Answer(
-                "record", st.state == "stopped",
+                "record",
+                st.state == "stopped",
                 f"recording {st.state}: {st.path}, {st.written} messages written, "
                 f"{st.dropped} dropped" + (f"; {st.error}" if st.error else ""),
-                state, {"path": st.path},
+                state,
+                {"path": st.path},
             )
-        return Answer("record", False, f"action must be 'start' or 'stop', got {action!r}",
-                      state, {})
+        return Answer(
+            "record", False, f"action must be 'start' or 'stop', got {action!r}", state, {}
+        )
 
 
 # ---------------------------------------------------------------------------- client
@@ -462,9 +510,13 @@ class OperatorClient:
         self.cfg = config
         z = config.zenoh.mirrored()
         if connect:
-            z = ZenohSessionConfig(mode=z.mode, listen=(), connect=connect,
-                                   multicast_scouting=z.multicast_scouting,
-                                   gossip_scouting=z.gossip_scouting)
+            z = ZenohSessionConfig(
+                mode=z.mode,
+                listen=(),
+                connect=connect,
+                multicast_scouting=z.multicast_scouting,
+                gossip_scouting=z.gossip_scouting,
+            )
         self.zenoh = z
         self.session: Any = open_session(z)
 
@@ -509,16 +561,20 @@ class OperatorClient:
             raise OperationError(f"{key}: error reply: {reply.err.payload.to_string()}")
         raise self._no_daemon(key, timeout_s)
 
-    def command(self, name: str, arguments: Mapping[str, Any] | None = None,
-                wait_s: float = 2.0) -> dict[str, Any]:
+    def command(
+        self, name: str, arguments: Mapping[str, Any] | None = None, wait_s: float = 2.0
+    ) -> dict[str, Any]:
         """Send command ``name`` (see :data:`COMMANDS`) and return the daemon's answer
         (keys: command, accepted, reason, state, ...). OperationError if no daemon
         answers within ``wait_s`` [s] (plus the daemon's command timeout)."""
         if name not in COMMANDS:
             raise OperationError(f"unknown command {name!r}; known: {', '.join(COMMANDS)}")
         self.wait_for_daemon(wait_s)
-        return self._get(self.cfg.key(f"cmd/{name}"), json.dumps(dict(arguments or {})),
-                         wait_s + self.cfg.command_timeout_s)
+        return self._get(
+            self.cfg.key(f"cmd/{name}"),
+            json.dumps(dict(arguments or {})),
+            wait_s + self.cfg.command_timeout_s,
+        )
 
     def status(self, wait_s: float = 2.0) -> dict[str, Any]:
         """The daemon's status document."""

@@ -86,9 +86,7 @@ class LoopConfig:
     def __post_init__(self) -> None:
         for cpu in self.cpu_affinity:
             if isinstance(cpu, bool) or not isinstance(cpu, int) or cpu < 0:
-                raise ValueError(
-                    f"cpu_affinity entries must be CPU numbers >= 0, got {cpu!r}"
-                )
+                raise ValueError(f"cpu_affinity entries must be CPU numbers >= 0, got {cpu!r}")
         if len(set(self.cpu_affinity)) != len(self.cpu_affinity):
             raise ValueError(f"cpu_affinity lists a CPU twice: {list(self.cpu_affinity)}")
         if self.spin_s >= self.period_s:
@@ -228,6 +226,25 @@ def set_affinity(cpus: tuple[int, ...], who: str = "loop thread") -> RtResult:
             )
         return RtResult(key, False, f"affinity to CPUs {wanted} refused: {_errno_text(code)}{hint}")
     return RtResult(key, True, f"{who} pinned to CPUs {wanted}")
+
+
+HELPER_FIFO_PRIORITY = 1
+"""SCHED_FIFO priority of a process's other Python threads when its loop runs RT."""
+
+
+def set_helper_rt(config: LoopConfig, who: str) -> RtResult | None:
+    """Put the calling helper thread (``who``: the operator thread, a main thread) under
+    SCHED_FIFO priority 1 when the loop of ``config`` runs SCHED_FIFO; None otherwise.
+
+    Every Python thread of the process takes the GIL. A helper at normal priority can
+    be preempted by any ordinary process while it holds the GIL, and the loop then
+    waits for it for a whole time slice (a priority inversion through the GIL). At
+    FIFO 1 no ordinary process preempts it, and the loop (and the recorder's shipper)
+    still preempt it at once.
+    """
+    if config.sched_fifo_priority <= HELPER_FIFO_PRIORITY:
+        return None
+    return set_sched_fifo(HELPER_FIFO_PRIORITY, who)
 
 
 def lock_memory(libc: _Libc | None = None) -> RtResult:

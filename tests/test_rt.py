@@ -249,3 +249,32 @@ def test_bad_loop_config_is_refused(tmp_path: Path, text: str, message: str) -> 
         load_loop_config(p)
     assert message in str(info.value)
     assert str(p) in str(info.value)
+
+
+def test_helper_threads_follow_an_rt_loop_at_fifo_1() -> None:
+    """A helper thread is lifted to SCHED_FIFO 1 only when the loop itself runs FIFO
+    above 1; the outcome (granted or refused with the reason) is reported."""
+    import threading
+
+    from rig.rt import HELPER_FIFO_PRIORITY, LoopConfig, set_helper_rt
+
+    assert set_helper_rt(LoopConfig(), "t") is None
+    assert set_helper_rt(LoopConfig(sched_fifo_priority=1), "t") is None
+    got: list[object] = []
+
+    def helper() -> None:
+        r = set_helper_rt(LoopConfig(sched_fifo_priority=80), "test helper")
+        got.append(r)
+        if r is not None and r.ok:
+            got.append(os.sched_getscheduler(0))
+
+    t = threading.Thread(target=helper)
+    t.start()
+    t.join()
+    r = got[0]
+    assert r is not None and r.option == "sched_fifo_priority"  # type: ignore[attr-defined]
+    if r.ok:  # type: ignore[attr-defined]
+        assert got[1] == os.SCHED_FIFO and f"priority {HELPER_FIFO_PRIORITY}" in str(r)
+    else:
+        assert "refused" in str(r)
+    assert os.sched_getscheduler(0) == os.SCHED_OTHER  # only the helper thread moved

@@ -13,12 +13,18 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import pkgutil
 import sys
 from collections.abc import Sequence
 from types import ModuleType
 
 from rig.errors import RigError
+
+# One BLAS thread, set before any subcommand imports numpy: the models' matrices are
+# 12 x 12, and OpenBLAS's worker threads (one per CPU) only compete with the real-time
+# loops of `rig run` and `rig plant` for the two cores. An explicit setting wins.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 
 def _command_modules() -> dict[str, str]:

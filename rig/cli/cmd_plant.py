@@ -105,6 +105,7 @@ def _report(sim: Any, last: dict[str, int], quiet: bool) -> None:
 def run(args: argparse.Namespace) -> int:
     from rig.faults import fault_key, load_scenario
     from rig.plant_sim import PlantSimulator, load_setup
+    from rig.rt import set_helper_rt
 
     overrides = [*args.set, *(["recorder.enabled=false"] if args.no_record else [])]
     setup = load_setup(args.config, overrides, args.bus)
@@ -164,7 +165,9 @@ def run(args: argparse.Namespace) -> int:
         while thread.is_alive():
             thread.join(setup.sim.report_interval_s)
             if not shown_rt and sim.loop is not None and sim.loop.running:
-                for r in (*sim.loop.rt_results, *sim.recorder.ship_rt_results):
+                helper = set_helper_rt(setup.loop, "main thread")
+                extra = () if helper is None else (helper,)
+                for r in (*sim.loop.rt_results, *sim.recorder.ship_rt_results, *extra):
                     if not r.ok or not args.quiet:
                         print(f"plant: {r}", flush=True)
                 shown_rt = True

@@ -26,13 +26,26 @@ HELP = "run the rig daemon (control loop, safety, recorder, zenoh operator inter
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--config", type=Path, metavar="FILE",
-                        help="top-level configuration (default config/rig.toml)")
-    parser.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
-                        help="override a value, e.g. loop.sched_fifo_priority=80 "
-                             "(repeatable; value parsed as TOML)")
-    parser.add_argument("--duration", type=float, metavar="S",
-                        help="stop after S seconds (default: run until SIGINT/SIGTERM)")
+    parser.add_argument(
+        "--config",
+        type=Path,
+        metavar="FILE",
+        help="top-level configuration (default config/rig.toml)",
+    )
+    parser.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="SECTION.KEY=VALUE",
+        help="override a value, e.g. loop.sched_fifo_priority=80 "
+        "(repeatable; value parsed as TOML)",
+    )
+    parser.add_argument(
+        "--duration",
+        type=float,
+        metavar="S",
+        help="stop after S seconds (default: run until SIGINT/SIGTERM)",
+    )
 
 
 def _print_events(daemon: Daemon) -> None:
@@ -45,6 +58,7 @@ def run(args: argparse.Namespace) -> int:
     from rig.daemon import Daemon, load_rig_config
     from rig.errors import ConfigError
     from rig.operator import OperatorInterface
+    from rig.rt import set_helper_rt
 
     if args.duration is not None and not args.duration > 0:
         raise ConfigError(f"--duration must be > 0 s, got {args.duration}")
@@ -62,11 +76,16 @@ def run(args: argparse.Namespace) -> int:
         daemon.start()
         if not daemon.wait_running(5.0):
             _print_events(daemon)
-            print(f"error: the control loop did not start: {daemon.loop_error or 'timeout'}",
-                  flush=True)
+            print(
+                f"error: the control loop did not start: {daemon.loop_error or 'timeout'}",
+                flush=True,
+            )
             return 1
         for r in daemon.rt_results:
             print(f"rt: {r}", flush=True)
+        helper = set_helper_rt(cfg.loop, "main thread")
+        if helper is not None:
+            print(f"rt: {helper}", flush=True)
         op.open()
         rec = daemon.recorder.status()
         z = cfg.operator.zenoh
@@ -82,8 +101,9 @@ def run(args: argparse.Namespace) -> int:
         while not stop.is_set():
             _print_events(daemon)
             if not daemon.loop_alive:
-                print(f"error: the control loop stopped: {daemon.loop_error or 'unknown'}",
-                      flush=True)
+                print(
+                    f"error: the control loop stopped: {daemon.loop_error or 'unknown'}", flush=True
+                )
                 status = 1
                 break
             if t_end is not None and time.monotonic() >= t_end:
@@ -100,11 +120,17 @@ def run(args: argparse.Namespace) -> int:
     res = daemon.loop_result
     if res is not None:
         p99 = res.summary.lateness_p99_s * 1e6 if res.summary is not None else float("nan")
-        print(f"stopped: {res.cycles} cycles, {res.overruns} overruns ({res.skipped} skipped "
-              f"deadlines), lateness p99 {p99:.0f} us", flush=True)
+        print(
+            f"stopped: {res.cycles} cycles, {res.overruns} overruns ({res.skipped} skipped "
+            f"deadlines), lateness p99 {p99:.0f} us",
+            flush=True,
+        )
     rec = daemon.recorder.status()
     if rec.path:
-        print(f"recording {rec.state}: {rec.path} ({rec.written} messages, {rec.dropped} "
-              f"dropped){': ' + rec.error if rec.error else ''}", flush=True)
+        print(
+            f"recording {rec.state}: {rec.path} ({rec.written} messages, {rec.dropped} "
+            f"dropped){': ' + rec.error if rec.error else ''}",
+            flush=True,
+        )
     print("torque zero, bus and zenoh sessions closed", flush=True)
     return status

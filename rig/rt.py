@@ -228,23 +228,70 @@ def set_affinity(cpus: tuple[int, ...], who: str = "loop thread") -> RtResult:
     return RtResult(key, True, f"{who} pinned to CPUs {wanted}")
 
 
-HELPER_FIFO_PRIORITY = 1
-"""SCHED_FIFO priority of a process's other Python threads when its loop runs RT."""
+TRANSPORT_PRIORITY_BELOW_LOOP = 20
+"""zenoh's link threads run SCHED_FIFO this much below a SCHED_FIFO loop."""
+TRANSPORT_THREADS = ("rx-", "tx-")
+"""Name prefixes of zenoh's link threads (receive and transmit of each link)."""
 
 
-def set_helper_rt(config: LoopConfig, who: str) -> RtResult | None:
-    """Put the calling helper thread (``who``: the operator thread, a main thread) under
-    SCHED_FIFO priority 1 when the loop of ``config`` runs SCHED_FIFO; None otherwise.
+class ThreadRaiser:
+    """Puts the transport's threads of this process (zenoh's ``rx-N`` / ``tx-N`` link
+    threads, found by name in ``/proc/self/task``) under SCHED_FIFO beneath the loop.
 
-    Every Python thread of the process takes the GIL. A helper at normal priority can
-    be preempted by any ordinary process while it holds the GIL, and the loop then
-    waits for it for a whole time slice (a priority inversion through the GIL). At
-    FIFO 1 no ordinary process preempts it, and the loop (and the recorder's shipper)
-    still preempt it at once.
+    The laser frames reach the loop through those threads. At normal priority, on a
+    2-core machine where two SCHED_FIFO loops and the recorders' writers also run,
+    they waited 5-10 ms for a CPU now and then: the plant sent its frames every 1 ms,
+    the daemon received none for up to 18 ms, then a burst, and its E2E timeout
+    watchdog faulted the rig (rig demo recordings). Threads appear when a link comes
+    up, so :meth:`poll` is called periodically by a non-loop thread; each thread is
+    set once. Does nothing unless the loop runs SCHED_FIFO.
     """
-    if config.sched_fifo_priority <= HELPER_FIFO_PRIORITY:
-        return None
-    return set_sched_fifo(HELPER_FIFO_PRIORITY, who)
+
+    def __init__(self, config: LoopConfig) -> None:
+        prio = config.sched_fifo_priority
+        self.priority = max(1, prio - TRANSPORT_PRIORITY_BELOW_LOOP) if prio else 0
+        self._done: set[int] = set()
+
+    def poll(self) -> list[RtResult]:
+        """Set the transport threads not seen before; returns what was done or refused."""
+        if not self.priority or not hasattr(os, "sched_setscheduler"):
+            return []
+        out: list[RtResult] = []
+        try:
+            tids = [int(t) for t in os.listdir("/proc/self/task")]
+        except OSError:
+            return []
+        for tid in tids:
+            if tid in self._done:
+                continue
+            try:
+                with open(f"/proc/self/task/{tid}/comm") as fh:
+                    name = fh.read().strip()
+            except OSError:
+                continue
+            if not name.startswith(TRANSPORT_THREADS):
+                continue
+            self._done.add(tid)
+            try:
+                os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(self.priority))
+            except OSError as exc:
+                out.append(
+                    RtResult(
+                        "transport_threads",
+                        False,
+                        f"zenoh thread {name} not raised to "
+                        f"SCHED_FIFO {self.priority}: {_errno_text(exc.errno or 0)}",
+                    )
+                )
+                continue
+            out.append(
+                RtResult(
+                    "transport_threads",
+                    True,
+                    f"zenoh thread {name} runs SCHED_FIFO priority {self.priority}",
+                )
+            )
+        return out
 
 
 def lock_memory(libc: _Libc | None = None) -> RtResult:

@@ -77,9 +77,7 @@ def test_sched_fifo_refusal_says_what_to_grant(monkeypatch: pytest.MonkeyPatch) 
     monkeypatch.setattr(os, "sched_setscheduler", refuse)
     res = set_sched_fifo(80)
     assert not res.ok and res.option == "sched_fifo_priority"
-    assert res.message.startswith(
-        "SCHED_FIFO priority 80 refused: Operation not permitted (EPERM)"
-    )
+    assert res.message.startswith("SCHED_FIFO priority 80 refused: Operation not permitted (EPERM)")
     assert "CAP_SYS_NICE" in res.message
     assert "RLIMIT_RTPRIO >= 80" in res.message
     assert "LimitRTPRIO=80" in res.message
@@ -251,30 +249,41 @@ def test_bad_loop_config_is_refused(tmp_path: Path, text: str, message: str) -> 
     assert str(p) in str(info.value)
 
 
-def test_helper_threads_follow_an_rt_loop_at_fifo_1() -> None:
-    """A helper thread is lifted to SCHED_FIFO 1 only when the loop itself runs FIFO
-    above 1; the outcome (granted or refused with the reason) is reported."""
+def test_transport_threads_are_raised_beneath_an_rt_loop() -> None:
+    """ThreadRaiser finds this process's zenoh link threads by name (rx-N, tx-N) and puts
+    each, once, under SCHED_FIFO 20 below the loop; other threads are left alone; it does
+    nothing for a loop that is not RT."""
+    import ctypes
     import threading
 
-    from rig.rt import HELPER_FIFO_PRIORITY, LoopConfig, set_helper_rt
+    from rig.rt import LoopConfig, ThreadRaiser
 
-    assert set_helper_rt(LoopConfig(), "t") is None
-    assert set_helper_rt(LoopConfig(sched_fifo_priority=1), "t") is None
-    got: list[object] = []
+    libc = ctypes.CDLL(None, use_errno=True)
+    named = threading.Event()
+    done = threading.Event()
+    tids: list[int] = []
 
-    def helper() -> None:
-        r = set_helper_rt(LoopConfig(sched_fifo_priority=80), "test helper")
-        got.append(r)
-        if r is not None and r.ok:
-            got.append(os.sched_getscheduler(0))
+    def link_thread() -> None:
+        libc.prctl(15, b"rx-7", 0, 0, 0)  # PR_SET_NAME, as zenoh names its threads
+        tids.append(threading.get_native_id())
+        named.set()
+        done.wait(5.0)
 
-    t = threading.Thread(target=helper)
+    t = threading.Thread(target=link_thread)
     t.start()
-    t.join()
-    r = got[0]
-    assert r is not None and r.option == "sched_fifo_priority"  # type: ignore[attr-defined]
-    if r.ok:  # type: ignore[attr-defined]
-        assert got[1] == os.SCHED_FIFO and f"priority {HELPER_FIFO_PRIORITY}" in str(r)
-    else:
-        assert "refused" in str(r)
-    assert os.sched_getscheduler(0) == os.SCHED_OTHER  # only the helper thread moved
+    try:
+        assert named.wait(5.0)
+        assert ThreadRaiser(LoopConfig()).poll() == []
+        raiser = ThreadRaiser(LoopConfig(sched_fifo_priority=80))
+        got = raiser.poll()
+        assert [r.option for r in got] == ["transport_threads"] and "rx-7" in got[0].message
+        if got[0].ok:
+            assert os.sched_getscheduler(tids[0]) == os.SCHED_FIFO
+            assert os.sched_getparam(tids[0]).sched_priority == 60
+        else:
+            assert "not raised" in got[0].message
+        assert raiser.poll() == []  # once per thread
+        assert os.sched_getscheduler(0) == os.SCHED_OTHER  # this thread is not a link
+    finally:
+        done.set()
+        t.join()

@@ -6,6 +6,7 @@ import argparse
 import signal
 import sys
 import threading
+import time
 from pathlib import Path
 from types import FrameType
 from typing import Any
@@ -105,7 +106,7 @@ def _report(sim: Any, last: dict[str, int], quiet: bool) -> None:
 def run(args: argparse.Namespace) -> int:
     from rig.faults import fault_key, load_scenario
     from rig.plant_sim import PlantSimulator, load_setup
-    from rig.rt import set_helper_rt
+    from rig.rt import ThreadRaiser
 
     overrides = [*args.set, *(["recorder.enabled=false"] if args.no_record else [])]
     setup = load_setup(args.config, overrides, args.bus)
@@ -162,12 +163,18 @@ def run(args: argparse.Namespace) -> int:
         thread.start()
         last = {"events": 0, "errors": 0, "lost": 0, "rec_failed": 0}
         shown_rt = False
+        raiser = ThreadRaiser(setup.loop)
+        next_report = time.monotonic() + setup.sim.report_interval_s
         while thread.is_alive():
-            thread.join(setup.sim.report_interval_s)
+            thread.join(min(0.1, setup.sim.report_interval_s))
+            for r in raiser.poll():
+                if not r.ok or not args.quiet:
+                    print(f"plant: {r}", flush=True)
+            if time.monotonic() < next_report and thread.is_alive():
+                continue
+            next_report += setup.sim.report_interval_s
             if not shown_rt and sim.loop is not None and sim.loop.running:
-                helper = set_helper_rt(setup.loop, "main thread")
-                extra = () if helper is None else (helper,)
-                for r in (*sim.loop.rt_results, *sim.recorder.ship_rt_results, *extra):
+                for r in (*sim.loop.rt_results, *sim.recorder.ship_rt_results):
                     if not r.ok or not args.quiet:
                         print(f"plant: {r}", flush=True)
                 shown_rt = True

@@ -58,7 +58,7 @@ def run(args: argparse.Namespace) -> int:
     from rig.daemon import Daemon, load_rig_config
     from rig.errors import ConfigError
     from rig.operator import OperatorInterface
-    from rig.rt import set_helper_rt
+    from rig.rt import ThreadRaiser
 
     if args.duration is not None and not args.duration > 0:
         raise ConfigError(f"--duration must be > 0 s, got {args.duration}")
@@ -83,9 +83,6 @@ def run(args: argparse.Namespace) -> int:
             return 1
         for r in daemon.rt_results:
             print(f"rt: {r}", flush=True)
-        helper = set_helper_rt(cfg.loop, "main thread")
-        if helper is not None:
-            print(f"rt: {helper}", flush=True)
         op.open()
         rec = daemon.recorder.status()
         z = cfg.operator.zenoh
@@ -98,7 +95,10 @@ def run(args: argparse.Namespace) -> int:
             flush=True,
         )
         t_end = time.monotonic() + args.duration if args.duration else None
+        raiser = ThreadRaiser(cfg.loop)
         while not stop.is_set():
+            for r in raiser.poll():
+                print(f"rt: {r}", flush=True)
             _print_events(daemon)
             if not daemon.loop_alive:
                 print(

@@ -41,6 +41,7 @@ from typing import Any
 from drivers.zenoh_session import ZenohSessionConfig, open_session
 from rig.daemon import Daemon, LoopCommand, OperatorConfig
 from rig.errors import OperationError, RigError
+from rig.rt import set_helper_rt
 from rig.safety import Request, State
 
 LOOP_COMMANDS: Mapping[str, Request] = {
@@ -249,6 +250,11 @@ class OperatorInterface:
 
     # -- the thread ---------------------------------------------------------------------
     def _run(self) -> None:
+        d = self.daemon
+        if d.loop.apply_rt:
+            r = set_helper_rt(d.config.loop, "operator thread")
+            if r is not None:
+                d.events.append(f"rt: {r}")
         cfg = self.cfg
         tel_period = 1.0 / cfg.telemetry_rate_hz
         now = time.monotonic()

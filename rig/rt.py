@@ -228,6 +228,26 @@ def set_affinity(cpus: tuple[int, ...], who: str = "loop thread") -> RtResult:
     return RtResult(key, True, f"{who} pinned to CPUs {wanted}")
 
 
+HELPER_FIFO_PRIORITY = 1
+"""SCHED_FIFO priority of a process's other Python threads when its loop runs RT."""
+
+
+def set_helper_rt(config: LoopConfig, who: str) -> RtResult | None:
+    """Put the calling helper thread (``who``: the operator thread, a main thread) under
+    SCHED_FIFO priority 1 when the loop of ``config`` runs SCHED_FIFO; None otherwise.
+
+    Every Python thread of the process takes the GIL. A helper at normal priority can
+    be preempted by any ordinary process while it holds the GIL (on the 2-core machine:
+    the other process's recorder writer), and the loop then waits for it for a time
+    slice, a priority inversion through the GIL. At FIFO 1 no ordinary process
+    preempts it, and the loop, the recorder's shipper and the transport threads still
+    preempt it at once.
+    """
+    if config.sched_fifo_priority <= HELPER_FIFO_PRIORITY:
+        return None
+    return set_sched_fifo(HELPER_FIFO_PRIORITY, who)
+
+
 TRANSPORT_PRIORITY_BELOW_LOOP = 20
 """zenoh's link threads run SCHED_FIFO this much below a SCHED_FIFO loop."""
 TRANSPORT_THREADS = ("rx-", "tx-")

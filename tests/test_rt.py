@@ -275,14 +275,15 @@ def test_transport_threads_are_raised_beneath_an_rt_loop() -> None:
         assert named.wait(5.0)
         assert ThreadRaiser(LoopConfig()).poll() == []
         raiser = ThreadRaiser(LoopConfig(sched_fifo_priority=80))
-        got = raiser.poll()
-        assert [r.option for r in got] == ["transport_threads"] and "rx-7" in got[0].message
+        # other tests' zenoh sessions may have left real link threads in this process
+        got = [r for r in raiser.poll() if "rx-7" in r.message]
+        assert [r.option for r in got] == ["transport_threads"]
         if got[0].ok:
             assert os.sched_getscheduler(tids[0]) == os.SCHED_FIFO
             assert os.sched_getparam(tids[0]).sched_priority == 60
         else:
             assert "not raised" in got[0].message
-        assert raiser.poll() == []  # once per thread
+        assert not [r for r in raiser.poll() if "rx-7" in r.message]  # once per thread
         assert os.sched_getscheduler(0) == os.SCHED_OTHER  # this thread is not a link
     finally:
         done.set()

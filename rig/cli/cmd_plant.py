@@ -106,7 +106,7 @@ def _report(sim: Any, last: dict[str, int], quiet: bool) -> None:
 def run(args: argparse.Namespace) -> int:
     from rig.faults import fault_key, load_scenario
     from rig.plant_sim import PlantSimulator, load_setup
-    from rig.rt import ThreadRaiser
+    from rig.rt import ThreadRaiser, set_helper_rt
 
     overrides = [*args.set, *(["recorder.enabled=false"] if args.no_record else [])]
     setup = load_setup(args.config, overrides, args.bus)
@@ -164,6 +164,9 @@ def run(args: argparse.Namespace) -> int:
         last = {"events": 0, "errors": 0, "lost": 0, "rec_failed": 0}
         shown_rt = False
         raiser = ThreadRaiser(setup.loop)
+        helper = set_helper_rt(setup.loop, "main thread")
+        if helper is not None and (not helper.ok or not args.quiet):
+            print(f"plant: {helper}", flush=True)
         next_report = time.monotonic() + setup.sim.report_interval_s
         while thread.is_alive():
             thread.join(min(0.1, setup.sim.report_interval_s))

@@ -58,7 +58,7 @@ def run(args: argparse.Namespace) -> int:
     from rig.daemon import Daemon, load_rig_config
     from rig.errors import ConfigError
     from rig.operator import OperatorInterface
-    from rig.rt import ThreadRaiser
+    from rig.rt import ThreadRaiser, set_helper_rt
 
     if args.duration is not None and not args.duration > 0:
         raise ConfigError(f"--duration must be > 0 s, got {args.duration}")
@@ -83,6 +83,9 @@ def run(args: argparse.Namespace) -> int:
             return 1
         for r in daemon.rt_results:
             print(f"rt: {r}", flush=True)
+        helper = set_helper_rt(cfg.loop, "main thread")
+        if helper is not None:
+            print(f"rt: {helper}", flush=True)
         op.open()
         rec = daemon.recorder.status()
         z = cfg.operator.zenoh

@@ -171,6 +171,7 @@ class E2EReceiver:
         "_crc",
         "_ids",
         "_last",
+        "_seen_ok",
         "_stale",
         "_synced",
         "frame",
@@ -202,6 +203,7 @@ class E2EReceiver:
         self._last = -1
         self._synced = False
         self._stale = False
+        self._seen_ok = False
         self.last_ok_t = t0
         """Loop time of the last ``OK`` frame [s] (or of :meth:`reset`)."""
 
@@ -210,6 +212,7 @@ class E2EReceiver:
         self._last = -1
         self._synced = False
         self._stale = False
+        self._seen_ok = False
         self.last_ok_t = t
 
     def check(self, data: bytes | bytearray | memoryview, t: float) -> E2EStatus:
@@ -245,14 +248,23 @@ class E2EReceiver:
         self.n_ok += 1
         self.last_ok_t = t
         self._stale = False
+        self._seen_ok = True
         return E2EStatus.OK
 
     def stale(self, t: float) -> bool:
-        """True if no ``OK`` frame arrived in the last ``timeout`` seconds before ``t``."""
+        """True if no ``OK`` frame arrived in the last ``timeout`` seconds before ``t``.
+
+        A timeout counts (``timeout``, an E2E error) only once the frame has been
+        received since :meth:`reset`: a frame that has not arrived yet (the plant still
+        starting, the link not up) is stale, but its absence is for the watchdogs on
+        missing frames and heartbeats (rig/safety.py), not an end-to-end failure; at
+        start-up every consumed frame would otherwise count one.
+        """
         if t - self.last_ok_t > self.timeout:
             if not self._stale:
                 self._stale = True
-                self.n_timeout += 1
+                if self._seen_ok:
+                    self.n_timeout += 1
                 self._last = -1
                 self._synced = False
             return True

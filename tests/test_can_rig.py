@@ -152,14 +152,24 @@ def test_frozen_counter_goes_stale(pair: Any) -> None:
 
 
 def test_missing_frames_time_out(pair: Any) -> None:
-    rig, _, _ = pair
+    """Frames that never came are stale but no E2E failure (the missing-frame and
+    heartbeat watchdogs own that); frames that stop coming count one timeout each."""
+    rig, plant, _ = pair
     for k in range(7):
         assert rig.read(k * DT, DT) is ReturnType.OK
     h = rig.health(6 * DT)
     assert h.laser_stale and h.laser_cycles_f == 7
     assert h.plant_heartbeat_age == pytest.approx(6 * DT)
     assert h.converter_heartbeat_age == pytest.approx(6 * DT)
-    assert dict(h.e2e)["LASER_F"].timeout == 1
+    assert dict(h.e2e)["LASER_F"].timeout == 0 and h.e2e_errors == 0
+    for k in range(7, 10):  # the plant starts sending
+        plant.send_laser("f", 0.001, 0.0)
+        rig.read(k * DT, DT)
+    assert dict(rig.health(9 * DT).e2e)["LASER_F"].ok >= 1
+    for k in range(10, 17):  # ... and stops
+        rig.read(k * DT, DT)
+    h = rig.health(16 * DT)
+    assert h.laser_stale and dict(h.e2e)["LASER_F"].timeout == 1
 
 
 def test_error_frames_and_bus_off_are_detected(pair: Any) -> None:

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import base64
 import dataclasses
+import itertools
 import json
 import math
 import mmap
@@ -467,6 +468,7 @@ _OP_SCHEMA = 0x03
 _OP_CHANNEL = 0x04
 _OP_MESSAGE = 0x05
 _OP_CHUNK = 0x06
+_OP_MESSAGE_INDEX = 0x07
 _RECORD_SIZE_LIMIT = 1 << 31  # as _Scan gives StreamReader
 _zstandard: Any = getattr(_mcap_stream, "zstandard", None)  # the modules mcap decompresses
 _lz4: Any = getattr(_mcap_stream, "lz4", None)  # with (None when not installed)
@@ -474,6 +476,11 @@ _HEAD = struct.Struct("<BQ")
 _MSG_HEAD = struct.Struct("<BQHIQ")  # opcode, length, channel id, sequence, log time
 _CHUNK_HEAD = struct.Struct("<QQQII")  # start, end, uncompressed size, crc, len(compression)
 _U64 = struct.Struct("<Q")
+_INDEX_HEAD = struct.Struct("<HI")  # MessageIndex: channel id, byte length of the entries
+_INDEX_ENTRY = np.dtype([("t", "<u8"), ("o", "<u8")])  # log time, offset in the chunk
+_MSG_FIXED = np.dtype(  # a Message record's header, packed (23 B)
+    [("op", "u1"), ("len", "<u8"), ("cid", "<u2"), ("seq", "<u4"), ("lt", "<u8")]
+)
 _READERS: dict[int, Callable[[ReadDataStream], Any]] = {
     _OP_SCHEMA: Schema.read,
     _OP_CHANNEL: Channel.read,
@@ -490,6 +497,7 @@ _READERS: dict[int, Callable[[ReadDataStream], Any]] = {
     0x0F: DataEnd.read,
 }
 """The library's parser per top-level opcode (StreamReader._read_record's table)."""
+_CACHED = (_OP_SCHEMA, _OP_CHANNEL)
 
 
 class _Irregular(Exception):
@@ -527,6 +535,12 @@ class _FastScan(_Scan):
         self.sinks: dict[str, tuple[list[int], list[bytes]]] = {t: ([], []) for t in self.want}
         self._sink_of: dict[int, tuple[list[int], list[bytes]]] = {}
         self.special_msgs: list[tuple[int, int, bytes]] = []
+        # per channel: [count, first, last log time] of the chunks read through their
+        # message indexes (self.times holds the walked ones)
+        self.index_stats: dict[int, list[int]] = {}
+        self.indexed_chunks = 0
+        self.walked_chunks = 0
+        self._parsed: dict[tuple[int, bytes], Any] = {}
 
     def run(self) -> None:
         try:
@@ -558,15 +572,18 @@ class _FastScan(_Scan):
                 self._torn(n, f"a record of {ln} B at byte {pos}, {n - body_at} B left")
                 return
             if op == _OP_CHUNK:
-                if not self._chunk(data, body_at, ln):
+                if not self._chunk(data, body_at, ln, end):
                     return
+            elif op == _OP_MESSAGE_INDEX:  # read through _message_indexes after its chunk
+                _check_message_index(data, body_at, ln)
             elif op == _OP_MESSAGE:
                 if ln < 22:
                     raise _Irregular("short message record")
                 cid, _seq, lt = struct.unpack_from("<HIQ", data, body_at)
                 self._messages([(cid, lt, data[body_at + 22 : end])])
             elif op in _READERS:
-                rec = _parse(op, data[body_at:end])
+                body = data[body_at:end]
+                rec = self._parse_known(op, body) if op in _CACHED else _parse(op, body)
                 if op == _OP_FOOTER:
                     self.complete = True
                     if data[end : end + 8] != _MAGIC:
@@ -575,6 +592,15 @@ class _FastScan(_Scan):
                     return
                 self._record(rec)
             pos = end
+
+    def _parse_known(self, op: int, body: bytes) -> Any:
+        """:func:`_parse` of a schema or channel record, once per distinct body (the
+        summary section repeats the data section's schemas and channels)."""
+        key = (op, body)
+        rec = self._parsed.get(key)
+        if rec is None:
+            rec = self._parsed[key] = _parse(op, body)
+        return rec
 
     def _torn(self, at: int, what: str) -> None:
         self.complete = False
@@ -601,8 +627,10 @@ class _FastScan(_Scan):
         elif isinstance(rec, Attachment):
             self.attachments[rec.name] = rec
 
-    def _chunk(self, data: mmap.mmap, at: int, ln: int) -> bool:
-        """Decompress, check and walk one chunk; False when reading ends here."""
+    def _chunk(self, data: mmap.mmap, at: int, ln: int, after: int) -> bool:
+        """Decompress, check and read one chunk (through its message indexes, which
+        start at ``after``, when they are complete and agree with it, else by walking
+        its records); False when reading ends here."""
         if ln < 40:
             raise _Irregular("short chunk record")
         _start, _end, usize, crc, clen = _CHUNK_HEAD.unpack_from(data, at)
@@ -647,13 +675,130 @@ class _FastScan(_Scan):
         except Exception as exc:  # cut-off chunk: decompression or CRC fails
             self.truncated_reason = f"last chunk is incomplete ({_describe(exc)})"
             return False
-        self._chunk_records(raw)
+        indexes = _message_indexes(data, after)
+        if indexes is None or not self._indexed_chunk(raw, indexes):
+            self.walked_chunks += 1
+            self._chunk_records(raw, 0, len(raw))
         return True
 
-    def _chunk_records(self, raw: bytes) -> None:
-        """The records of one decompressed chunk (mcap's breakup_chunk, inlined)."""
+    def _indexed_chunk(self, raw: bytes, indexes: list[tuple[int, npt.NDArray[Any]]]) -> bool:
+        """Read one chunk through its message indexes: the result :meth:`_chunk_records`
+        gives, or False (nothing read) when the indexes do not describe the chunk.
+
+        Every index entry must point at a Message record of its channel inside the
+        chunk, and the records must not overlap; what lies between them (the schemas and
+        channels, and anything else) is walked and must hold no Message record. So every
+        byte of the chunk is accounted for and each message is read exactly once, from
+        its own record (log time and data; the index's log times are not used). Only
+        the wanted and the special channels' data are sliced out, in file order.
+        """
         m = len(raw)
-        q = 0
+        cids = np.asarray([c for c, _ in indexes], dtype=np.uint16)
+        sizes = np.asarray([len(e) for _, e in indexes], dtype=np.int64)
+        offs_u = (
+            np.concatenate([e["o"] for _, e in indexes]) if len(indexes) > 1 else indexes[0][1]["o"]
+        )
+        if m < 31 or int(offs_u.max()) > m - 31:  # a Message record has at least 31 B
+            return False
+        offs = offs_u.astype(np.int64)
+        rows = np.lib.stride_tricks.sliding_window_view(
+            np.frombuffer(raw, dtype=np.uint8), _MSG_FIXED.itemsize
+        )
+        head = rows[offs].view(_MSG_FIXED)[:, 0]  # each message's first 23 bytes
+        lens = head["len"]
+        icid = np.repeat(cids, sizes)
+        if (
+            (head["op"] != _OP_MESSAGE).any()
+            or (lens < 22).any()
+            or (lens > m).any()
+            or (head["cid"] != icid).any()
+        ):
+            return False
+        ends = offs + 9 + lens.astype(np.int64)
+        order = np.argsort(offs, kind="stable")
+        s_offs, s_ends = offs[order], ends[order]
+        if s_ends[-1] > m or (s_ends[:-1] > s_offs[1:]).any():
+            return False
+        # the gaps between the messages: walk their record headers before reading anything
+        cut = np.flatnonzero(s_ends[:-1] != s_offs[1:])
+        gaps = list(zip(s_ends[cut].tolist(), s_offs[cut + 1].tolist(), strict=True))
+        if s_offs[0] > 0:
+            gaps.insert(0, (0, int(s_offs[0])))
+        if s_ends[-1] < m:
+            gaps.append((int(s_ends[-1]), m))
+        for a, b in gaps:
+            q = a
+            while q < b:
+                if q + 9 > b:
+                    return False
+                op, ln = _HEAD.unpack_from(raw, q)
+                if op == _OP_MESSAGE or q + 9 + ln > b:
+                    return False  # a message the indexes miss, or a record across a message
+                if op == _OP_CHANNEL and ln >= 2:
+                    # a message of this channel before its channel record: the walk does
+                    # not hand it to the channel's sink; leave such a chunk to the walk
+                    (ch_id,) = struct.unpack_from("<H", raw, q + 9)
+                    if (offs[icid == ch_id] < q).any():
+                        return False
+                q += 9 + ln
+        for a, b in gaps:
+            self._chunk_records(raw, a, b)
+        # counts and time range per channel, from the records' own log times
+        lts = head["lt"]
+        nonempty = np.flatnonzero(sizes)
+        starts = np.concatenate(([0], np.cumsum(sizes)[:-1]))[nonempty]
+        lo = np.minimum.reduceat(lts, starts).tolist()
+        hi = np.maximum.reduceat(lts, starts).tolist()
+        stats = self.index_stats
+        for c, k, a, b in zip(
+            cids[nonempty].tolist(), sizes[nonempty].tolist(), lo, hi, strict=True
+        ):
+            st = stats.get(c)
+            if st is None:
+                stats[c] = [k, a, b]
+            else:
+                st[0] += k
+                st[1] = min(st[1], a)
+                st[2] = max(st[2], b)
+        # the data of the wanted and the special channels, in file order
+        present = set(cids[nonempty].tolist())
+        by_sink: dict[int, tuple[tuple[list[int], list[bytes]], list[int]]] = {}
+        for c in present:
+            sink = self._sink_of.get(c)
+            if sink is not None:
+                by_sink.setdefault(id(sink), (sink, []))[1].append(c)
+        for sink, chans in by_sink.values():
+            sel = self._in_order(order, icid, chans)
+            sink[0].extend(lts[sel].tolist())
+            a_b = zip(offs[sel].tolist(), ends[sel].tolist(), strict=True)
+            sink[1].extend([raw[a + 31 : b] for a, b in a_b])
+        special = [c for c in present if c in self.specials.kind]
+        if special:
+            sel = self._in_order(order, icid, special)
+            self.special_msgs.extend(
+                (c, t, raw[a + 31 : b])
+                for c, t, a, b in zip(
+                    icid[sel].tolist(),
+                    lts[sel].tolist(),
+                    offs[sel].tolist(),
+                    ends[sel].tolist(),
+                    strict=True,
+                )
+            )
+        self.indexed_chunks += 1
+        return True
+
+    @staticmethod
+    def _in_order(
+        order: npt.NDArray[np.intp], icid: npt.NDArray[np.uint16], chans: list[int]
+    ) -> npt.NDArray[np.intp]:
+        """The entries of channels ``chans``, in file order (``order`` sorts by offset)."""
+        mask = icid == chans[0] if len(chans) == 1 else np.isin(icid, chans)
+        return order[mask[order]]
+
+    def _chunk_records(self, raw: bytes, q: int, m: int) -> None:
+        """The records of one decompressed chunk from byte q to byte m (mcap's
+        breakup_chunk, inlined)."""
         unpack = _MSG_HEAD.unpack_from
         times = self.times
         sink_of = self._sink_of
@@ -686,7 +831,7 @@ class _FastScan(_Scan):
                     special_msgs.append((cid, lt, raw[q + 31 : end]))
             elif op in (_OP_SCHEMA, _OP_CHANNEL):
                 body = raw[q + 9 : end]
-                rec = _parse(op, body)
+                rec = self._parse_known(op, body)
                 stream_len = len(body)
                 if op == _OP_CHANNEL and _channel_size(rec) != stream_len:
                     raise _Irregular("channel record length")
@@ -705,6 +850,42 @@ class _FastScan(_Scan):
                 sink[1].append(payload)
             if cid in self.specials.kind:
                 self.special_msgs.append((cid, lt, payload))
+
+
+def _check_message_index(data: mmap.mmap, at: int, ln: int) -> None:
+    """Raise _Irregular where mcap's MessageIndex.read fails on this record body (as
+    :func:`_parse` would), without building its list of entries."""
+    if ln < 6:
+        raise _Irregular("short message index record")
+    _cid, rl = _INDEX_HEAD.unpack_from(data, at)
+    if 6 + -(-rl // 16) * 16 > ln:  # the library reads whole entries up to rl
+        raise _Irregular("message index entries beyond its record")
+
+
+def _message_indexes(data: mmap.mmap, at: int) -> list[tuple[int, npt.NDArray[Any]]] | None:
+    """The MessageIndex records that follow a chunk (from byte ``at``) as (channel id,
+    entries) for the channels with entries; None when there are none, when one is not
+    well formed, or when the file ends before a record that is not a message index (the
+    chunk's indexes may then be incomplete: a recording killed after the chunk)."""
+    n = len(data)
+    out: list[tuple[int, npt.NDArray[Any]]] = []
+    p = at
+    while p < n and data[p] == _OP_MESSAGE_INDEX:
+        if p + 9 > n:
+            return None
+        _op, ln = _HEAD.unpack_from(data, p)
+        b = p + 9
+        if ln > _RECORD_SIZE_LIMIT or b + ln > n or ln < 6:
+            return None
+        cid, rl = _INDEX_HEAD.unpack_from(data, b)
+        if rl % 16 or 6 + rl > ln:
+            return None
+        if rl:
+            out.append((cid, np.frombuffer(data[b + 6 : b + 6 + rl], dtype=_INDEX_ENTRY)))
+        p = b + ln
+    if p >= n or not out:
+        return None
+    return out
 
 
 def _str_size(text: str) -> int:
@@ -769,6 +950,9 @@ def _decode_fast(
         else:
             columns[t] = TopicColumns(np.asarray(lts, dtype=np.int64), got)
     counts = {cid: (len(tl), min(tl), max(tl)) for cid, tl in scan.times.items()}
+    for cid, (k, lo, hi) in scan.index_stats.items():
+        c = counts.get(cid)
+        counts[cid] = (k, lo, hi) if c is None else (c[0] + k, min(c[1], lo), max(c[2], hi))
     return _finish(
         scan,
         counts,
@@ -808,20 +992,31 @@ def _orjson_columns(
         objs = [loads(d) for d in datas]
     except orjson.JSONDecodeError:
         return None
-    if not all(type(o) is dict for o in objs):
+    if not set(map(type, objs)) <= {dict}:
         return None
     out: dict[str, npt.NDArray[Any]] = {}
     nan = math.nan
     try:
         for f, kind in fields.items():
-            got = [o.get(f) for o in objs]
+            got = list(map(dict.get, objs, itertools.repeat(f)))
+            types = set(map(type, got))
+            # numpy converts exactly these as bool() and float() do (None: NaN); the
+            # rest (a string, a container) value by value
             if kind == "bool":
-                out[f] = np.asarray([bool(v) for v in got], dtype=bool)
+                if types <= {bool}:
+                    out[f] = np.array(got, dtype=bool)
+                else:
+                    out[f] = np.asarray([bool(v) for v in got], dtype=bool)
+            elif types <= _PLAIN_NUMBERS:
+                out[f] = np.array(got, dtype=np.float64)
             else:
                 out[f] = np.asarray([nan if v is None else float(v) for v in got], dtype=np.float64)
     except (TypeError, ValueError):
         return None
     return out
+
+
+_PLAIN_NUMBERS = {float, int, type(None)}
 
 
 def iter_messages(path: str | Path, topic: str | None = None) -> Iterator[LogMessage]:

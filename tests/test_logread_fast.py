@@ -66,8 +66,12 @@ def _assert_same(
     return fast
 
 
-def _small(path: Path, n: int = 300, compression: str = "zstd") -> None:
-    rec = Recorder(RecorderConfig(chunk_size=1024, compression=compression))
+def _small(
+    path: Path, n: int = 300, compression: str = "zstd", message_index: bool = False
+) -> None:
+    rec = Recorder(
+        RecorderConfig(chunk_size=1024, compression=compression, message_index=message_index)
+    )
     cid = rec.register_channel("/a", "t.A", [Field("i", "integer"), "x", Field("ok", "boolean")])
     fid = rec.register_frame_channel("/can/rx")
     tid = rec.register_transition_channel()
@@ -119,9 +123,12 @@ def test_cut_reference_copies_read_the_same(tmp_path: Path) -> None:
         assert not fast.info.complete and fast.info.truncated_reason
 
 
-def test_every_cut_of_a_many_chunk_recording_reads_the_same(tmp_path: Path) -> None:
+@pytest.mark.parametrize("message_index", [False, True])
+def test_every_cut_of_a_many_chunk_recording_reads_the_same(
+    tmp_path: Path, message_index: bool
+) -> None:
     full = tmp_path / "full.mcap"
-    _small(full)
+    _small(full, message_index=message_index)
     data = full.read_bytes()
     cut = tmp_path / "cut.mcap"
     counts = []
@@ -151,10 +158,13 @@ def _chunk_data_offsets(data: bytes) -> list[tuple[int, int]]:
     return out
 
 
+@pytest.mark.parametrize("message_index", [False, True])
 @pytest.mark.parametrize("compression", ["zstd", "none"])
-def test_a_corrupted_chunk_ends_the_reading_the_same_way(tmp_path: Path, compression: str) -> None:
+def test_a_corrupted_chunk_ends_the_reading_the_same_way(
+    tmp_path: Path, compression: str, message_index: bool
+) -> None:
     full = tmp_path / "full.mcap"
-    _small(full, compression=compression)
+    _small(full, compression=compression, message_index=message_index)
     data = bytearray(full.read_bytes())
     chunks = _chunk_data_offsets(bytes(data))
     assert len(chunks) > 10
@@ -219,6 +229,10 @@ def test_compact_numbers_convert_bit_for_bit(tmp_path: Path) -> None:
         123456789012345678901234567890,
         -7,
         2**53 + 1,
+        2**63,  # orjson's int range ends at 2**64: numpy converts them as float() does
+        2**63 + 2**10 + 1,
+        2**64 - 1,
+        -(2**63),
         1e22,
         None,
         1 / 3,

@@ -498,6 +498,11 @@ _READERS: dict[int, Callable[[ReadDataStream], Any]] = {
 }
 """The library's parser per top-level opcode (StreamReader._read_record's table)."""
 _CACHED = (_OP_SCHEMA, _OP_CHANNEL)
+INDEX_MIN_ENTRIES = 2048
+"""Fewest message index entries for which a chunk is read through its indexes: numpy's
+fixed cost per chunk (about 0.15 ms) outweighs walking fewer records (about 0.3 us
+each). The recorder's default 64 KiB chunks hold about 300 messages of the 1 kHz mix
+and are walked; bench/bench_replay.py measured the crossover near 1200 entries."""
 
 
 class _Irregular(Exception):
@@ -676,7 +681,11 @@ class _FastScan(_Scan):
             self.truncated_reason = f"last chunk is incomplete ({_describe(exc)})"
             return False
         indexes = _message_indexes(data, after)
-        if indexes is None or not self._indexed_chunk(raw, indexes):
+        if (
+            indexes is None
+            or sum(len(e) for _, e in indexes) < INDEX_MIN_ENTRIES
+            or not self._indexed_chunk(raw, indexes)
+        ):
             self.walked_chunks += 1
             self._chunk_records(raw, 0, len(raw))
         return True

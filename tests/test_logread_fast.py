@@ -125,8 +125,9 @@ def test_cut_reference_copies_read_the_same(tmp_path: Path) -> None:
 
 @pytest.mark.parametrize("message_index", [False, True])
 def test_every_cut_of_a_many_chunk_recording_reads_the_same(
-    tmp_path: Path, message_index: bool
+    tmp_path: Path, message_index: bool, monkeypatch: pytest.MonkeyPatch
 ) -> None:
+    monkeypatch.setattr(logread, "INDEX_MIN_ENTRIES", 1)  # small chunks through the indexes
     full = tmp_path / "full.mcap"
     _small(full, message_index=message_index)
     data = full.read_bytes()

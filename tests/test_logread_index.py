@@ -27,6 +27,13 @@ ROOT = Path(__file__).parents[1]
 REFERENCE = ROOT / "tests" / "data" / "replay" / "reference.mcap"
 
 
+@pytest.fixture(autouse=True)
+def index_small_chunks(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Read every indexed chunk through its indexes, however few messages it holds
+    (the recordings here have small chunks, so that there are many)."""
+    monkeypatch.setattr(logread, "INDEX_MIN_ENTRIES", 1)
+
+
 def _bench() -> ModuleType:
     spec = importlib.util.spec_from_file_location(
         "bench_replay", ROOT / "bench" / "bench_replay.py"
@@ -358,3 +365,21 @@ def test_the_bench_rerecording_keeps_every_message(reference_pair: tuple[Path, P
         return (c.id, c.topic, c.schema_name, c.schema, c.fields, c.metadata)
 
     assert [key(c) for c in a.channels] == [key(c) for c in ref.channels]
+
+
+def test_small_chunks_are_walked_and_large_ones_read_through_their_indexes(
+    tmp_path: Path, reference_pair: tuple[Path, Path], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.undo()  # the default threshold
+    assert logread.INDEX_MIN_ENTRIES == 2048
+    _plain, indexed = reference_pair  # 64 KiB chunks: about 300 messages each
+    scan = _fast(indexed, tuple(REQUIRED))
+    assert scan.indexed_chunks == 0 and scan.walked_chunks > 10
+    one = _bench().rerecord(REFERENCE, tmp_path / "one.mcap")  # one chunk, as the reference
+    scan = _fast(one, tuple(REQUIRED))
+    assert scan.indexed_chunks == 1 and scan.walked_chunks == 0
+    ref = logread.scan_log(REFERENCE, columns=COLUMNS)
+    got = _assert_same(one, (), COLUMNS)
+    for t, cols in got.columns.items():
+        for f, arr in cols.values.items():
+            assert arr.tobytes() == ref.columns[t].values[f].tobytes()

@@ -9,8 +9,9 @@ Three figures per log, each the median over ``--repeat`` runs:
   stepped cycle by cycle, the comparison with the logged commands);
 * load: rig.replay.load_replay_log (rig.logread's fast reader by default: it walks the
   MCAP records with struct, decompresses and CRC-checks each chunk, and, when the
-  chunk is followed by MCAP message indexes, reads only the records of the channels
-  replay needs through them; without indexes it walks every record, skipping the
+  chunk is followed by MCAP message indexes of at least
+  rig.logread.INDEX_MIN_ENTRIES messages, reads only the records of the channels
+  replay needs through them; otherwise it walks every record, skipping the
   messages of the channels replay does not need, CAN frames included, without decoding
   them; then it decodes the five controller channels' messages with orjson and reads
   the needed fields column by column);

@@ -1014,19 +1014,22 @@ def wait_for_gap(
         if now >= give_up:
             return
         if x > period_ns - before_ns:
-            time.sleep((period_ns - x) * 1e-9)  # into the next cycle, then look again
-        elif cycle_end_ns is None:
-            if x >= after_ns:
-                return
-            time.sleep((after_ns - x) * 1e-9)
-        elif cycle_end_ns() >= now - x:
+            # past the gap: wake again `after` into the next cycle, never at its deadline
+            # (a thread waking then would ask for the GIL just as the loop starts)
+            time.sleep((period_ns - x + after_ns) * 1e-9)
+        elif cycle_end_ns is not None and cycle_end_ns() >= now - x:
             return  # the cycle of the newest deadline has ended
+        elif x < after_ns:
+            time.sleep((after_ns - x) * 1e-9)
+        elif cycle_end_ns is None:
+            return
         else:
-            time.sleep(_CYCLE_POLL_S)
+            time.sleep(_CYCLE_POLL_S)  # a long cycle, still running past `after`
 
 
-_CYCLE_POLL_S: Final = 5e-5
-"""How often a waiting thread looks again whether the loop's cycle has ended [s]."""
+_CYCLE_POLL_S: Final = 1e-4
+"""How often a waiting thread looks again whether a long cycle has ended [s] (each look
+takes the GIL, so not more often than the loop's switch interval)."""
 
 
 @dataclass(frozen=True)

@@ -11,6 +11,7 @@ is tagged ``demo``, the plant simulator's ``plant``; the summary names both.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import signal
 import subprocess
@@ -38,6 +39,7 @@ class DemoScenario:
     back_s: float = 2.0  # after the step back to 0
     ready_timeout_s: float = 20.0
     rt_priority: int = 80  # SCHED_FIFO priority of both loop threads; 0 = off
+    attempts: int = 3  # runs of the scenario when a watchdog faults the rig mid-run
 
 
 @dataclass(frozen=True)
@@ -52,6 +54,8 @@ class DemoResult:
     max_tau: float
     plant_recording: Path | None = None
     """The plant simulator's recording (None if it reported none)."""
+    faulted_attempts: tuple[str, ...] = ()
+    """Why each earlier run of the scenario ended in FAULT (empty: the first run passed)."""
 
 
 def vcan_available() -> bool:
@@ -205,6 +209,8 @@ def run_demo(
     recording: Path | None = None
     t0 = time.monotonic()
     failure: RigError | None = None
+    faulted: list[str] = []
+    since_ns = 0
     try:
         client = OperatorClient(cfg.operator)
         subs = [
@@ -287,18 +293,22 @@ def run_demo(
         rec = status.get("recorder", {})
         if rec.get("path"):
             recording = Path(rec["path"])
-        # As an operator would: a fault before the start (a watchdog that tripped while
-        # the two processes came up) is shown, reset, and waited out, a few times.
-        for attempt in range(4):
+
+        def reset_until_ready(first_timeout: float) -> None:
+            # As an operator would: a fault (a watchdog that tripped while the two
+            # processes came up, or during a faulted run) is shown and reset, again every
+            # 1.5 s while it persists: the E2E and overrun watchdogs count over a
+            # 1000-cycle window, so a reset within 1 s of the cause faults again.
             try:
-                wait_state("READY", scenario.ready_timeout_s if attempt == 0 else 5.0)
-                break
+                wait_state("READY", first_timeout)
+                return
             except RigError:
-                doc = progress.snapshot()
-                if doc.get("state") != "FAULT" or attempt == 3:
+                if progress.snapshot().get("state") != "FAULT":
                     raise
+            assert client is not None
+            for _ in range(6):
                 say(
-                    f"demo: the daemon is in FAULT before the start ({doc.get('fault', '')}); "
+                    f"demo: the daemon is in FAULT ({progress.snapshot().get('fault', '')}); "
                     "resetting it"
                 )
                 ans = client.command("reset")
@@ -306,14 +316,44 @@ def run_demo(
                     f"demo: reset -> {'accepted' if ans.get('accepted') else 'refused'}: "
                     f"{ans.get('reason', '')}"
                 )
-        command("enable")
-        hold(scenario.settle_s, "running", running=True)
-        command("ref", {"y": scenario.step_y, "bridge": "both"})
-        hold(scenario.hold_s, "step", running=True)
-        command("ref", {"y": 0.0, "bridge": "both"})
-        hold(scenario.back_s, "step back", running=True)
-        command("disable")
-        hold(0.3, "disabled")
+                end = time.monotonic() + 1.5
+                while time.monotonic() < end:
+                    if progress.snapshot().get("state") == "READY":
+                        return
+                    hold(0.25, "reset")
+            raise RigError(
+                f"the daemon stays in FAULT after 6 resets: {progress.snapshot().get('fault')}; "
+                f"see {out_dir}/daemon.log"
+            )
+
+        reset_until_ready(scenario.ready_timeout_s)
+        # The scenario. On this kind of machine both processes are sometimes held off
+        # their CPUs for several ms at once (the hypervisor); the daemon's watchdogs then
+        # fault the rig, as they must. The demo says so, resets the fault like an
+        # operator, and runs the scenario again, up to `attempts` times; the summary and
+        # the settling time are those of the run that completed.
+        for attempt in range(1, scenario.attempts + 1):
+            since_ns = time.monotonic_ns()
+            try:
+                command("enable")
+                hold(scenario.settle_s, "running", running=True)
+                command("ref", {"y": scenario.step_y, "bridge": "both"})
+                hold(scenario.hold_s, "step", running=True)
+                command("ref", {"y": 0.0, "bridge": "both"})
+                hold(scenario.back_s, "step back", running=True)
+                command("disable")
+                hold(0.3, "disabled")
+                break
+            except RigError as exc:
+                if progress.snapshot().get("state") != "FAULT" or attempt == scenario.attempts:
+                    raise
+                faulted.append(str(exc))
+                say(
+                    f"demo: run {attempt} of {scenario.attempts} ended in FAULT ({exc}); "
+                    "resetting and running the scenario again"
+                )
+                command("ref", {"y": 0.0, "bridge": "both"})
+                reset_until_ready(5.0)
         # the daemon stops its loop, then closes the recording, on SIGTERM (below)
         for s in subs:
             s.undeclare()
@@ -342,7 +382,15 @@ def run_demo(
         elif plant_rec is not None:
             say(f"demo: plant simulator's recording {plant_rec}")
         raise failure
-    return _summarise(recording, plant_rec, out_dir, scenario, tuple(progress.transitions), say)
+    result = _summarise(
+        recording, plant_rec, out_dir, scenario, tuple(progress.transitions), say, since_ns
+    )
+    if faulted:
+        say(
+            f"demo: passed on run {len(faulted) + 1} of {scenario.attempts}; earlier runs "
+            "ended in FAULT: " + "; ".join(faulted)
+        )
+    return dataclasses.replace(result, faulted_attempts=tuple(faulted))
 
 
 def _summarise(
@@ -352,7 +400,10 @@ def _summarise(
     scenario: DemoScenario,
     transitions: tuple[str, ...],
     say: Callable[[str], None],
+    since_ns: int = 0,
 ) -> DemoResult:
+    """Plot the recording and find the settling time of the step made at or after
+    ``since_ns`` (``time.monotonic_ns``, the clock of the daemon's log times)."""
     import numpy as np
 
     from rig.logread import load_topic
@@ -368,7 +419,9 @@ def _summarise(
     tt = (tau["t_ns"] - t0) * 1e-9
     # settling after the step: from the first cycle at the full reference
     settling: float | None = None
-    at_step = np.nonzero(np.abs(ref["y_ref_f"] - scenario.step_y) < 1e-9)[0]
+    at_step = np.nonzero(
+        (np.abs(ref["y_ref_f"] - scenario.step_y) < 1e-9) & (ref["t_ns"] >= since_ns)
+    )[0]
     if at_step.size:
         t_step = float(tr[at_step[0]])
         t_back = float(tr[at_step[-1]])

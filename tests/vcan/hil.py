@@ -25,9 +25,11 @@ in the VM even 100 Hz of real time was not kept (docs/vcan.md).
 Under a slowed clock (scale < 1) two settings change, both only CPU: ``loop.spin_s = 0``
 (the sleep's wake-up error shrinks by the scale, so no spinning is needed) and
 ``operator.poll_interval_s = 0.002 / scale`` (the operator thread polls on
-``threading.Event.wait``, which keeps wall-clock time). The daemon's recorder is off
-(``recorder.enabled = false``): the wire capture is the record here, and the MCAP
-writer's CPU would be taken from the two loops in the VM.
+``threading.Event.wait``, which keeps wall-clock time). The daemon's and the plant's
+recorders are off (``recorder.enabled = false``): the wire capture is the record here,
+and the MCAP writers' CPU would be taken from the two loops in the VM (with the plant
+recording, the stuck-sensor fault once came 12 cycles after the first stuck frame,
+bound 11: late frames in the emulated VM).
 
 The monitor (:meth:`HilRig.capture`) is a third socket on the bus, receiving every frame
 in the kernel's delivery order; frames are decoded with cantools and the DBC, never with
@@ -302,7 +304,7 @@ class HilRig:
         daemon_set = (*settings.bus, *slowed, *poll, "recorder.enabled=false",
                       f'operator.zenoh.listen=["tcp/127.0.0.1:{self.op_port}"]',
                       *settings.extra_daemon)
-        plant_set = (*settings.bus, *slowed,
+        plant_set = (*settings.bus, *slowed, "recorder.enabled=false",
                      f'plant_sim.command.zenoh.listen=["tcp/127.0.0.1:{self.cmd_port}"]',
                      *settings.extra_plant)
         self.daemon_argv = ["run", *(f for o in daemon_set for f in ("--set", o))]

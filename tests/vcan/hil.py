@@ -27,9 +27,9 @@ Under a slowed clock (scale < 1) two settings change, both only CPU: ``loop.spin
 ``operator.poll_interval_s = 0.002 / scale`` (the operator thread polls on
 ``threading.Event.wait``, which keeps wall-clock time). The daemon's and the plant's
 recorders are off (``recorder.enabled = false``): the wire capture is the record here,
-and the MCAP writers' CPU would be taken from the two loops in the VM (with the plant
-recording, the stuck-sensor fault once came 12 cycles after the first stuck frame,
-bound 11: late frames in the emulated VM).
+and the MCAP writers' CPU would be taken from the two loops in the VM (one CI run with
+the plant recording gave the stuck-sensor fault 12 cycles after the first stuck frame,
+against a bound of 11; the cause was not isolated).
 
 The monitor (:meth:`HilRig.capture`) is a third socket on the bus, receiving every frame
 in the kernel's delivery order; frames are decoded with cantools and the DBC, never with

@@ -301,7 +301,12 @@ class HilRig:
         )
         slowed = ("loop.spin_s=0.0",) if scale != 1.0 else ()
         poll = (f"operator.poll_interval_s={min(0.1, 0.002 / scale)!r}",) if scale != 1.0 else ()
+        # The overrun watchdog off (its limit above the window's 1000 cycles): in the
+        # emulated VM the host sometimes stalls the guest for several periods, and the
+        # daemon then faulted on overruns before the fault under test (CI, 2026-12-13).
+        # These tests check the frame watchdogs; tests/test_safety.py checks this one.
         daemon_set = (*settings.bus, *slowed, *poll, "recorder.enabled=false",
+                      "safety.overrun_limit=100000",
                       f'operator.zenoh.listen=["tcp/127.0.0.1:{self.op_port}"]',
                       *settings.extra_daemon)
         plant_set = (*settings.bus, *slowed, "recorder.enabled=false",

@@ -221,9 +221,17 @@ def test_stuck_sensor_drives_the_daemon_to_fault(pairs: Pairs, settings: HilSett
                           for i in own[k:k + 5]}) == 1), None)
     assert stuck is not None, f"{answer}: no stuck LASER_F values on the wire"
     wf = analyse_fault(db, frames)
-    n = None if wf.fault_cycle is None else wf.fault_cycle - wf.cycle_after(stuck)
-    assert n is not None and n <= n_bound + 1, (
-        f"{answer}: FAULT {n} cycles after the first stuck frame (bound {n_bound} + 1)")
+    assert wf.fault_cycle is not None, f"{answer}: no FAULT heartbeat on the wire"
+    n = wf.fault_cycle - wf.cycle_after(stuck)
+    # The bound is in frames (docs/safety.md: N repeated frames): the stuck frames the
+    # daemon's reads could have seen up to its FAULT cycle. In cycles it is the same at
+    # one frame per cycle, but a guest stalled by the emulating host delivers frames late
+    # and in bunches (one CI run: 15 cycles for 10 frames).
+    seen = sum(1 for j in own if j > stuck and wf.cycle_after(j) <= wf.fault_cycle)
+    assert seen <= n_bound + 1, (
+        f"{answer}: FAULT after {seen} repeated frames, {n} cycles after the first stuck "
+        f"frame (bound {n_bound} frames + 1)")
+    assert seen >= n_bound - 1, f"{answer}: FAULT after only {seen} repeated frames"
     assert not any(any(tau) for _, tau in wf.cycles[wf.fault_cycle:])
 
 

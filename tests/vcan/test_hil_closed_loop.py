@@ -223,15 +223,16 @@ def test_stuck_sensor_drives_the_daemon_to_fault(pairs: Pairs, settings: HilSett
     wf = analyse_fault(db, frames)
     assert wf.fault_cycle is not None, f"{answer}: no FAULT heartbeat on the wire"
     n = wf.fault_cycle - wf.cycle_after(stuck)
-    # The bound is in frames (docs/safety.md: N repeated frames): the stuck frames the
-    # daemon's reads could have seen up to its FAULT cycle. In cycles it is the same at
-    # one frame per cycle, but a guest stalled by the emulating host delivers frames late
-    # and in bunches (one CI run: 15 cycles for 10 frames).
-    seen = sum(1 for j in own if j > stuck and wf.cycle_after(j) <= wf.fault_cycle)
+    # The watchdog counts the cycles that bring a fresh LASER_F repeating the previous
+    # one (docs/safety.md); at one frame per cycle that is N frames. A guest stalled by
+    # the emulating host delivers frames late and in bunches (CI runs: 12 and 15 cycles,
+    # 13 frames), and frames read in the same cycle count once: so count those cycles.
+    fresh = {wf.cycle_after(j) for j in own if j > stuck}
+    seen = sum(1 for c in fresh if c <= wf.fault_cycle)
     assert seen <= n_bound + 1, (
-        f"{answer}: FAULT after {seen} repeated frames, {n} cycles after the first stuck "
-        f"frame (bound {n_bound} frames + 1)")
-    assert seen >= n_bound - 1, f"{answer}: FAULT after only {seen} repeated frames"
+        f"{answer}: FAULT after {seen} cycles with a fresh repeated frame, {n} cycles after "
+        f"the first stuck frame (bound {n_bound} + 1)")
+    assert seen >= n_bound - 1, f"{answer}: FAULT after only {seen} fresh repeated cycles"
     assert not any(any(tau) for _, tau in wf.cycles[wf.fault_cycle:])
 
 

@@ -591,3 +591,21 @@ def test_wait_for_gap_waits_for_the_end_of_a_long_cycle() -> None:
     start = time.monotonic_ns()
     wait_for_gap(deadline, period, 300_000, 300_000, lambda: ends["t"])
     assert time.monotonic_ns() - start < 3 * period + 2_000_000
+
+
+def test_a_writer_process_that_dies_fails_the_recording(tmp_path: Path) -> None:
+    """SIGKILL of the writer process: the recording fails with the exit status in its
+    error, pushes are refused quietly, and the chunks written before stay readable."""
+    rec = Recorder(RecorderConfig(chunk_size=1024))
+    cid = rec.register_channel("/x", "t.X", ["a", "b"])
+    path = tmp_path / "w.mcap"
+    rec.start(path)
+    for i in range(300):
+        rec.push(cid, T0 + i, (float(i), 0.0))
+    _wait(lambda: rec.status().durable >= 100)
+    os.kill(rec.writer_pid, signal.SIGKILL)
+    _push_until_failed(rec, cid)
+    status = rec.stop()
+    assert status.state == "failed" and "lost" in status.error and "-9" in status.error
+    assert rec.push(cid, T0, (1.0, 2.0)) is False
+    assert len(logread.load_topic(path, "/x")["a"]) >= 100

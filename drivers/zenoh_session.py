@@ -34,7 +34,7 @@ class ZenohSessionConfig:
     tx_queue_size: batches each of zenoh's data_high and data transmit queues holds
         (zenoh's default is 2).
     drop_wait_s: how long a put with congestion control DROP waits for room in a full
-        transmit queue before it drops the message [s] (zenoh's default is 1 ms).
+        transmit queue before it drops the message [s] (zenoh's default, 1 ms, kept).
     """
 
     mode: str = bounded(choices=("peer", "client"), default="peer")
@@ -43,7 +43,7 @@ class ZenohSessionConfig:
     multicast_scouting: bool = bounded(default=False)
     gossip_scouting: bool = bounded(default=False)
     tx_queue_size: int = bounded(ge=1, le=1024, default=16)
-    drop_wait_s: float = bounded(ge=0.0, le=1.0, unit="s", default=5e-5)
+    drop_wait_s: float = bounded(ge=0.0, le=1.0, unit="s", default=1e-3)
 
     def __post_init__(self) -> None:
         for ep in (*self.listen, *self.connect):

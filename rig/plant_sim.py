@@ -54,11 +54,12 @@ from numpy.typing import NDArray
 
 from drivers.can_link import BusFactory, error_frame
 from drivers.can_plant import TX_FRAMES, PlantCanInterface
-from drivers.can_rig import ConverterState, LaserState, PlantState, RollerState
+from drivers.can_rig import WHEELS, ConverterState, LaserState, PlantState, RollerState
 from drivers.codec import Codec
 from drivers.registry import DEFAULT_BUS_TOML, BusConfig
 from drivers.zenoh_session import ZenohSessionConfig, open_session
 from plant.integrate import Ros2
+from plant.linear import STATE_NAMES
 from plant.nonlinear import make_rhs
 from plant.params import PlantParams, load_plant_params
 from rig.config import CONFIG_DIR, apply_overrides, bounded, from_table, load_toml
@@ -536,20 +537,6 @@ class PlantSimulator:
         bus = self.setup.bus.channel
         self._ch_can_rx = rec.register_frame_channel(TOPIC_CAN_RX, bus=bus, direction="rx")
         self._ch_can_tx = rec.register_frame_channel(TOPIC_CAN_TX, bus=bus, direction="tx")
-        names = (
-            "y_f",
-            "y_r",
-            "psi_f",
-            "psi_r",
-            "dy_f",
-            "dy_r",
-            "dpsi_f",
-            "dpsi_r",
-            "dOmega_fr",
-            "dOmega_fl",
-            "dOmega_rr",
-            "dOmega_rl",
-        )
         units = (
             "m",
             "m",
@@ -572,13 +559,13 @@ class PlantSimulator:
                 Field("v_R", unit="m/s", description="roller surface speed"),
                 *(
                     Field(n, unit=u, description="model state (plant/nonlinear.py)")
-                    for n, u in zip(names, units, strict=True)
+                    for n, u in zip(STATE_NAMES, units, strict=True)
                 ),
             ],
             description="True state of the nonlinear model after this cycle's step; "
             "wheel speed omega_ij = -v_R / r0 + dOmega_ij",
         )
-        wheels = ("fr", "fl", "rr", "rl")
+        wheels = WHEELS
         self._ch_torque = rec.register_channel(
             TOPIC_TORQUE,
             "rig.PlantTorque",

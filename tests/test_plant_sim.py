@@ -28,6 +28,7 @@ from drivers.e2e import E2ESender
 from drivers.registry import BusConfig
 from drivers.zenoh_session import ZenohSessionConfig, closing_session
 from plant.integrate import Ros2
+from plant.linear import STATE_NAMES
 from plant.nonlinear import make_rhs
 from rig import logread
 from rig.config import CONFIG_DIR
@@ -714,21 +715,7 @@ def test_logged_state_follows_the_model_under_a_torque_step(tmp_path: Path) -> N
     p = r.sim.params
     stepper = Ros2.about_equilibrium(make_rhs(p, 2.0), DT, 1)
     x = np.zeros(12)
-    names = (
-        "y_f",
-        "y_r",
-        "psi_f",
-        "psi_r",
-        "dy_f",
-        "dy_r",
-        "dpsi_f",
-        "dpsi_r",
-        "dOmega_fr",
-        "dOmega_fl",
-        "dOmega_rr",
-        "dOmega_rl",
-    )
-    logged = np.column_stack([st[n] for n in names])
+    logged = np.column_stack([st[n] for n in STATE_NAMES])
     for k in range(450):
         x = stepper.step(x, (float(tq["tau_f"][k]), float(tq["tau_r"][k])))
         np.testing.assert_allclose(logged[k], x, rtol=0.0, atol=1e-12, err_msg=f"cycle {k}")

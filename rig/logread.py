@@ -469,6 +469,7 @@ _OP_CHANNEL = 0x04
 _OP_MESSAGE = 0x05
 _OP_CHUNK = 0x06
 _OP_MESSAGE_INDEX = 0x07
+_OP_CHUNK_INDEX = 0x08
 _RECORD_SIZE_LIMIT = 1 << 31  # as _Scan gives StreamReader
 _zstandard: Any = getattr(_mcap_stream, "zstandard", None)  # the modules mcap decompresses
 _lz4: Any = getattr(_mcap_stream, "lz4", None)  # with (None when not installed)
@@ -499,10 +500,15 @@ _READERS: dict[int, Callable[[ReadDataStream], Any]] = {
 """The library's parser per top-level opcode (StreamReader._read_record's table)."""
 _CACHED = (_OP_SCHEMA, _OP_CHANNEL)
 INDEX_MIN_ENTRIES = 2048
-"""Fewest message index entries for which a chunk is read through its indexes: numpy's
-fixed cost per chunk (about 0.15 ms) outweighs walking fewer records (about 0.3 us
-each). The recorder's default 64 KiB chunks hold about 300 messages of the 1 kHz mix
-and are walked; bench/bench_replay.py measured the crossover near 1200 entries."""
+"""Fewest message index entries for which chunks are read through their indexes: numpy's
+fixed cost per pass (about 0.15 ms) outweighs walking fewer records (about 0.3 us
+each); bench/bench_replay.py measured the crossover near 1200 entries. Consecutive
+indexed chunks are read in one pass (:data:`INDEX_BATCH_ENTRIES`), so the recorder's
+default 64 KiB chunks (about 300 messages of the 1 kHz mix each) go through their
+indexes too; a lone small chunk is walked."""
+INDEX_BATCH_ENTRIES = 1 << 16
+"""Index entries gathered from consecutive chunks before they are read in one pass
+(about 200 of the recorder's 64 KiB chunks, 13 MB decompressed)."""
 
 
 class _Irregular(Exception):
@@ -546,6 +552,10 @@ class _FastScan(_Scan):
         self.indexed_chunks = 0
         self.walked_chunks = 0
         self._parsed: dict[tuple[int, bytes], Any] = {}
+        # consecutive decompressed chunks with their message indexes, not yet read
+        self._pending: list[tuple[bytes, list[tuple[int, npt.NDArray[Any]]]]] = []
+        self._pending_entries = 0
+        self._zstd: Any = None  # one zstd decompression context for every chunk
 
     def run(self) -> None:
         try:
@@ -557,6 +567,7 @@ class _FastScan(_Scan):
                 raise LogFormatError(f"{self.path}: not an MCAP file")
             with mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ) as data:
                 self._walk(data)
+                self._flush_pending()
 
     def _walk(self, data: mmap.mmap) -> None:
         n = len(data)
@@ -579,8 +590,15 @@ class _FastScan(_Scan):
             if op == _OP_CHUNK:
                 if not self._chunk(data, body_at, ln, end):
                     return
-            elif op == _OP_MESSAGE_INDEX:  # read through _message_indexes after its chunk
+                pos = end
+                continue
+            if op == _OP_MESSAGE_INDEX:  # read through _message_indexes after its chunk
                 _check_message_index(data, body_at, ln)
+                pos = end
+                continue
+            self._flush_pending()  # the chunks before this record come first
+            if op == _OP_CHUNK_INDEX:  # nothing to keep; checked as the library parses it
+                _check_chunk_index(data, body_at, ln)
             elif op == _OP_MESSAGE:
                 if ln < 22:
                     raise _Irregular("short message record")
@@ -655,7 +673,9 @@ class _FastScan(_Scan):
             if compression == "zstd":
                 if _zstandard is None:
                     raise UnsupportedCompressionError("zstandard")
-                raw: bytes = _zstandard.decompress(packed, usize)
+                if self._zstd is None:
+                    self._zstd = _zstandard.ZstdDecompressor()
+                raw: bytes = self._zstd.decompress(packed, max_output_size=usize)
             elif compression == "lz4":
                 if _lz4 is None:
                     raise UnsupportedCompressionError("lz4")
@@ -681,35 +701,86 @@ class _FastScan(_Scan):
             self.truncated_reason = f"last chunk is incomplete ({_describe(exc)})"
             return False
         indexes = _message_indexes(data, after)
-        if (
-            indexes is None
-            or sum(len(e) for _, e in indexes) < INDEX_MIN_ENTRIES
-            or not self._indexed_chunk(raw, indexes)
-        ):
+        if indexes is None:
+            self._flush_pending()
             self.walked_chunks += 1
             self._chunk_records(raw, 0, len(raw))
+            return True
+        self._pending.append((raw, indexes))
+        self._pending_entries += sum(len(e) for _, e in indexes)
+        if self._pending_entries >= INDEX_BATCH_ENTRIES:
+            self._flush_pending()
         return True
 
-    def _indexed_chunk(self, raw: bytes, indexes: list[tuple[int, npt.NDArray[Any]]]) -> bool:
-        """Read one chunk through its message indexes: the result :meth:`_chunk_records`
-        gives, or False (nothing read) when the indexes do not describe the chunk.
+    def _flush_pending(self) -> None:
+        """Read the chunks gathered by :meth:`_chunk`: all in one pass through their
+        indexes when they hold :data:`INDEX_MIN_ENTRIES` entries or more and the indexes
+        describe them; else each on its own, through its indexes or walked."""
+        pending = self._pending
+        if not pending:
+            return
+        entries = self._pending_entries
+        self._pending = []
+        self._pending_entries = 0
+        if entries >= INDEX_MIN_ENTRIES and self._indexed_chunks(pending):
+            return
+        for one in pending:
+            if (
+                len(pending) > 1
+                and sum(len(e) for _, e in one[1]) >= INDEX_MIN_ENTRIES
+                and self._indexed_chunks([one])
+            ):
+                continue
+            self.walked_chunks += 1
+            self._chunk_records(one[0], 0, len(one[0]))
 
-        Every index entry must point at a Message record of its channel inside the
+    def _indexed_chunks(
+        self, chunks: list[tuple[bytes, list[tuple[int, npt.NDArray[Any]]]]]
+    ) -> bool:
+        """Read consecutive chunks (decompressed, each with its message indexes) through
+        their indexes: the result :meth:`_chunk_records` gives chunk after chunk, or
+        False (nothing read) when the indexes do not describe the chunks.
+
+        Every index entry must point at a Message record of its channel inside its own
         chunk, and the records must not overlap; what lies between them (the schemas and
-        channels, and anything else) is walked and must hold no Message record. So every
-        byte of the chunk is accounted for and each message is read exactly once, from
-        its own record (log time and data; the index's log times are not used). Only
-        the wanted and the special channels' data are sliced out, in file order.
+        channels, and anything else) is walked, chunk by chunk, and must hold no Message
+        record. So every byte of every chunk is accounted for and each message is read
+        exactly once, from its own record (log time and data; the index's log times are
+        not used). Only the wanted and the special channels' data are sliced out, in
+        file order. The chunks are read as one buffer, their indexes as one array.
         """
+        raw = chunks[0][0] if len(chunks) == 1 else b"".join(r for r, _ in chunks)
         m = len(raw)
-        cids = np.asarray([c for c, _ in indexes], dtype=np.uint16)
-        sizes = np.asarray([len(e) for _, e in indexes], dtype=np.int64)
-        offs_u = (
-            np.concatenate([e["o"] for _, e in indexes]) if len(indexes) > 1 else indexes[0][1]["o"]
-        )
-        if m < 31 or int(offs_u.max()) > m - 31:  # a Message record has at least 31 B
+        cid_l: list[int] = []
+        size_l: list[int] = []
+        off_l: list[npt.NDArray[Any]] = []
+        base_l: list[int] = []  # per index record: where its chunk starts in raw [B]
+        end_l: list[int] = []  # ... and ends
+        chunk_starts: list[int] = []  # where each chunk after the first starts in raw
+        base = 0
+        for r, idx in chunks:
+            n = len(r)
+            if n < 31:  # a Message record has at least 31 B
+                return False
+            if base:
+                chunk_starts.append(base)
+            for c, e in idx:
+                cid_l.append(c)
+                size_l.append(len(e))
+                off_l.append(e["o"])
+                base_l.append(base)
+                end_l.append(base + n)
+            base += n
+        cids = np.asarray(cid_l, dtype=np.uint16)
+        sizes = np.asarray(size_l, dtype=np.int64)
+        offs_u = np.concatenate(off_l) if len(off_l) > 1 else off_l[0]
+        chunk_end = np.repeat(np.asarray(end_l, dtype=np.int64), sizes)
+        chunk_base = np.repeat(np.asarray(base_l, dtype=np.int64), sizes)
+        if (offs_u > np.uint64(m)).any():
             return False
-        offs = offs_u.astype(np.int64)
+        offs = offs_u.astype(np.int64) + chunk_base
+        if (offs > chunk_end - 31).any():
+            return False
         rows = np.lib.stride_tricks.sliding_window_view(
             np.frombuffer(raw, dtype=np.uint8), _MSG_FIXED.itemsize
         )
@@ -724,9 +795,11 @@ class _FastScan(_Scan):
         ):
             return False
         ends = offs + 9 + lens.astype(np.int64)
+        if (ends > chunk_end).any():  # a message across the end of its chunk
+            return False
         order = np.argsort(offs, kind="stable")
         s_offs, s_ends = offs[order], ends[order]
-        if s_ends[-1] > m or (s_ends[:-1] > s_offs[1:]).any():
+        if (s_ends[:-1] > s_offs[1:]).any():
             return False
         # the gaps between the messages: walk their record headers before reading anything
         cut = np.flatnonzero(s_ends[:-1] != s_offs[1:])
@@ -735,6 +808,8 @@ class _FastScan(_Scan):
             gaps.insert(0, (0, int(s_offs[0])))
         if s_ends[-1] < m:
             gaps.append((int(s_ends[-1]), m))
+        if chunk_starts:  # no record crosses from one chunk into the next
+            gaps = _split_at(gaps, chunk_starts)
         for a, b in gaps:
             q = a
             while q < b:
@@ -794,7 +869,7 @@ class _FastScan(_Scan):
                     strict=True,
                 )
             )
-        self.indexed_chunks += 1
+        self.indexed_chunks += len(chunks)
         return True
 
     @staticmethod
@@ -859,6 +934,44 @@ class _FastScan(_Scan):
                 sink[1].append(payload)
             if cid in self.specials.kind:
                 self.special_msgs.append((cid, lt, payload))
+
+
+def _check_chunk_index(data: mmap.mmap, at: int, ln: int) -> None:
+    """Raise _Irregular where mcap's ChunkIndex.read fails on this record body (as
+    :func:`_parse` would), without building the record: its fixed fields, whole
+    (channel id, offset) entries up to the stated byte length, and a UTF-8
+    compression name must fit in ``ln`` bytes."""
+    end = at + ln
+    if ln < 36:
+        raise _Irregular("short chunk index record")
+    (offsets_len,) = struct.unpack_from("<I", data, at + 32)
+    p = at + 36 + 10 * -(-offsets_len // 10) + 8  # whole entries, then the index length
+    if p + 4 > end:
+        raise _Irregular("chunk index entries beyond its record")
+    (name_len,) = struct.unpack_from("<I", data, p)
+    p += 4
+    if p + name_len + 16 > end:
+        raise _Irregular("chunk index fields beyond its record")
+    try:
+        str(data[p : p + name_len], "utf-8")
+    except UnicodeDecodeError as exc:
+        raise _Irregular("chunk index compression name") from exc
+
+
+def _split_at(gaps: list[tuple[int, int]], cuts: list[int]) -> list[tuple[int, int]]:
+    """``gaps`` (sorted, disjoint [a, b) ranges) split at every point of ``cuts``
+    (sorted) strictly inside one."""
+    out: list[tuple[int, int]] = []
+    i, k = 0, len(cuts)
+    for a, b in gaps:
+        while i < k and cuts[i] <= a:
+            i += 1
+        while i < k and cuts[i] < b:
+            out.append((a, cuts[i]))
+            a = cuts[i]
+            i += 1
+        out.append((a, b))
+    return out
 
 
 def _check_message_index(data: mmap.mmap, at: int, ln: int) -> None:

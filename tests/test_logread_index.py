@@ -367,19 +367,118 @@ def test_the_bench_rerecording_keeps_every_message(reference_pair: tuple[Path, P
     assert [key(c) for c in a.channels] == [key(c) for c in ref.channels]
 
 
-def test_small_chunks_are_walked_and_large_ones_read_through_their_indexes(
+def test_small_chunks_are_read_through_their_indexes_in_batches(
     tmp_path: Path, reference_pair: tuple[Path, Path], monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    monkeypatch.undo()  # the default threshold
+    monkeypatch.undo()  # the default thresholds
     assert logread.INDEX_MIN_ENTRIES == 2048
-    _plain, indexed = reference_pair  # 64 KiB chunks: about 300 messages each
+    plain, indexed = reference_pair  # 64 KiB chunks: about 300 messages each
     scan = _fast(indexed, tuple(REQUIRED))
-    assert scan.indexed_chunks == 0 and scan.walked_chunks > 10
+    # read together, but for the last chunk: it follows the closing metadata records
+    # (the recorder's final status message), alone and small, and is walked
+    assert scan.indexed_chunks > 10 and scan.walked_chunks == 1
     one = _bench().rerecord(REFERENCE, tmp_path / "one.mcap")  # one chunk, as the reference
     scan = _fast(one, tuple(REQUIRED))
     assert scan.indexed_chunks == 1 and scan.walked_chunks == 0
     ref = logread.scan_log(REFERENCE, columns=COLUMNS)
-    got = _assert_same(one, (), COLUMNS)
-    for t, cols in got.columns.items():
-        for f, arr in cols.values.items():
-            assert arr.tobytes() == ref.columns[t].values[f].tobytes()
+    for log in (one, indexed):
+        got = _assert_same(log, (), COLUMNS)
+        for t, cols in got.columns.items():
+            for f, arr in cols.values.items():
+                assert arr.tobytes() == ref.columns[t].values[f].tobytes()
+    # several batches, each of a few chunks: the same again
+    monkeypatch.setattr(logread, "INDEX_BATCH_ENTRIES", 1000)
+    monkeypatch.setattr(logread, "INDEX_MIN_ENTRIES", 500)
+    scan = _fast(indexed, tuple(REQUIRED))
+    assert scan.indexed_chunks > 10 and scan.walked_chunks <= 1  # the last batch may be small
+    _same_scans(_assert_same(indexed, (), COLUMNS), _assert_same(plain, (), COLUMNS))
+
+
+def test_a_lone_small_indexed_chunk_is_walked(
+    tmp_path: Path, small_pair: tuple[Path, Path], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Below INDEX_MIN_ENTRIES in all, the chunks are walked (numpy's fixed cost)."""
+    _plain, indexed = small_pair
+    monkeypatch.setattr(logread, "INDEX_MIN_ENTRIES", 10_000)
+    scan = _fast(indexed, TOPICS)
+    assert scan.indexed_chunks == 0 and scan.walked_chunks > 20
+    _assert_same(indexed, TOPICS, SMALL_COLUMNS)
+
+
+@pytest.mark.parametrize("batch", [1, 7, 1 << 16])
+def test_a_corrupted_index_in_a_batch_reads_the_same(
+    tmp_path: Path,
+    small_pair: tuple[Path, Path],
+    monkeypatch: pytest.MonkeyPatch,
+    batch: int,
+) -> None:
+    """One chunk's bad index fails its batch; the batch is then read chunk by chunk:
+    the bad chunk walked, the others through their indexes."""
+    plain, indexed = small_pair
+    monkeypatch.setattr(logread, "INDEX_BATCH_ENTRIES", batch)
+    good = _fast(indexed)
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(bytes(_corrupt_offset("inside a message")(bytearray(indexed.read_bytes()))))
+    scan = _fast(bad)
+    assert scan.walked_chunks == 1 and scan.indexed_chunks == good.indexed_chunks - 1
+    _same_scans(
+        _assert_same(bad, TOPICS, SMALL_COLUMNS), _assert_same(plain, TOPICS, SMALL_COLUMNS)
+    )
+
+
+def test_split_at_cuts_gaps_at_chunk_starts() -> None:
+    assert logread._split_at([(0, 10), (20, 30)], [5, 10, 20, 25, 40]) == [
+        (0, 5),
+        (5, 10),
+        (20, 25),
+        (25, 30),
+    ]
+    assert logread._split_at([(3, 4)], []) == [(3, 4)]
+    assert logread._split_at([], [1, 2]) == []
+
+
+def _chunk_index_records(data: bytes) -> list[tuple[int, int]]:
+    return [(s, e) for op, s, e in _records(data) if op == 0x08]
+
+
+@pytest.mark.parametrize(
+    "how", ["offsets past the end", "name past the end", "name not UTF-8", "short"]
+)
+def test_a_malformed_chunk_index_hands_the_file_to_the_library(
+    tmp_path: Path, small_pair: tuple[Path, Path], how: str
+) -> None:
+    """The fast reader skips ChunkIndex records without building them, but fails on
+    exactly the ones the library's parser fails on."""
+    _plain, indexed = small_pair
+    data = bytearray(indexed.read_bytes())
+    s, e = _chunk_index_records(bytes(data))[0]
+    body = s + 9
+    (olen,) = struct.unpack_from("<I", data, body + 32)
+    name_at = body + 36 + olen + 8
+    if how == "offsets past the end":
+        struct.pack_into("<I", data, body + 32, e - body)
+    elif how == "name past the end":
+        struct.pack_into("<I", data, name_at, e - name_at)
+    elif how == "name not UTF-8":
+        (nlen,) = struct.unpack_from("<I", data, name_at)
+        assert nlen == 4  # "zstd"
+        data[name_at + 4] = 0xFF
+    else:
+        struct.pack_into("<Q", data, s + 1, 20)  # a 20-byte record, then garbage
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(bytes(data))
+    with pytest.raises(logread._Irregular):
+        logread._check_chunk_index(bytes(data), body, struct.unpack_from("<Q", data, s + 1)[0])
+    with pytest.raises(Exception):  # noqa: B017 - what the library raises, whatever it is
+        logread._parse(0x08, bytes(data[body : body + struct.unpack_from("<Q", data, s + 1)[0]]))
+    _assert_same(bad, TOPICS, SMALL_COLUMNS, whole_file_fast=False)
+
+
+def test_a_well_formed_chunk_index_passes_the_check(small_pair: tuple[Path, Path]) -> None:
+    _plain, indexed = small_pair
+    data = indexed.read_bytes()
+    recs = _chunk_index_records(data)
+    assert len(recs) > 20
+    for s, e in recs:
+        logread._check_chunk_index(data, s + 9, e - s - 9)
+        logread._parse(0x08, data[s + 9 : e])

@@ -61,6 +61,8 @@ from datetime import datetime
 from pathlib import Path
 from typing import IO, Any, Final, Literal
 
+import mcap.writer as _mcap_writer
+import zstandard
 from mcap.writer import CompressionType, IndexType, Writer
 
 from rig.config import CONFIG_DIR, bounded, from_table, load_toml
@@ -119,6 +121,11 @@ class RecorderConfig:
     """Longest time a written message waits in an open chunk."""
     compression: str = bounded(choices=("zstd", "lz4", "none"), default="zstd")
     """Chunk compression."""
+    zstd_level: int = bounded(ge=1, le=22, default=1)
+    """zstd compression level of the chunks (``compression = "zstd"``). Level 1 builds a
+    32 KiB match table for a 64 KiB chunk where zstd's default level 3 builds 384 KiB, for
+    almost the same file size; the writer's compression then disturbs a control loop on
+    the next CPU far less (BENCHMARKS.md, recorder lateness)."""
     poll_interval_s: float = bounded(gt=0.0, le=0.1, unit="s", default=0.002)
     """Writer thread's sleep when the queue is empty."""
     status_interval_s: float = bounded(gt=0.0, le=60.0, unit="s", default=1.0)
@@ -344,6 +351,33 @@ def _record_encoder(fields: tuple[str, ...]) -> Callable[[int, tuple[Any, ...]],
         return text.encode("ascii")
 
     return encode
+
+
+class _ZstdAtLevel:
+    """Stands in for the zstandard module inside mcap.writer, which compresses every
+    chunk with ``zstandard.compress(data)`` (zstd's default level 3) and has no setting
+    for the level: the thread that writes a recording compresses at the level its
+    :class:`_McapFile` set (:func:`_use_zstd_level`); any other thread at level 3, as the
+    library would."""
+
+    def __init__(self) -> None:
+        self._local = threading.local()
+
+    def set_level(self, level: int) -> None:
+        self._local.level = level
+
+    def compress(self, data: bytes) -> bytes:
+        level: int = getattr(self._local, "level", 3)
+        return zstandard.ZstdCompressor(level=level).compress(data)
+
+
+_ZSTD: Final = _ZstdAtLevel()
+setattr(_mcap_writer, "zstandard", _ZSTD)  # noqa: B010 - not exported; see _ZstdAtLevel
+
+
+def _use_zstd_level(level: int) -> None:
+    """Compress the chunks this thread's mcap Writer closes at zstd ``level``."""
+    _ZSTD.set_level(level)
 
 
 _COMPRESSION: Final = {
@@ -1216,6 +1250,7 @@ class _McapFile:
 
     def _close_chunk(self) -> None:
         """Close the open chunk and hand it to the OS (and to disk when fsync is on)."""
+        _use_zstd_level(self.config.zstd_level)  # this thread's chunks, at this level
         self.writer.flush()  # type: ignore[no-untyped-call]
         if self.config.fsync:
             os.fsync(self.stream.fileno())
@@ -1258,6 +1293,7 @@ class _McapFile:
         )
         if self.chunk_bytes:
             c.chunks += 1
+        _use_zstd_level(self.config.zstd_level)
         self.writer.finish()  # type: ignore[no-untyped-call]
         c.durable = c.written
         self.stream.flush()

@@ -469,6 +469,40 @@ def test_config_file_and_bounds() -> None:
         from_table(RecorderConfig, {"file_name": "x.log"}, "t")
     with pytest.raises(ConfigError, match="unknown"):
         from_table(RecorderConfig, {"chunk": 1}, "t")
+    with pytest.raises(ConfigError, match="zstd_level"):
+        from_table(RecorderConfig, {"zstd_level": 0}, "t")
+    assert cfg.zstd_level == 1
+
+
+@pytest.mark.parametrize("level", [1, 9])
+def test_chunks_are_compressed_at_the_configured_zstd_level(
+    tmp_path: Path, level: int, writer: str
+) -> None:
+    """Every chunk is exactly what zstd makes of its records at ``zstd_level``; mcap
+    Writers of other threads keep the library's level 3."""
+    import zstandard
+    from mcap.records import Chunk
+    from mcap.stream_reader import StreamReader
+
+    rec = Recorder(RecorderConfig(writer=writer, zstd_level=level, chunk_size=4096))
+    cid = rec.register_channel("/x", "t.X", ["a", "b"])
+    path = tmp_path / "z.mcap"
+    rec.start(path)
+    for i in range(2000):
+        rec.push(cid, T0 + i, (i * 0.001, math.sin(i * 0.01)))
+    rec.stop()
+    with path.open("rb") as fh:
+        chunks = [r for r in StreamReader(fh, emit_chunks=True).records if isinstance(r, Chunk)]
+    assert len(chunks) > 5
+    for ch in chunks:
+        assert ch.compression == "zstd"
+        raw = zstandard.ZstdDecompressor().decompress(ch.data, ch.uncompressed_size)
+        assert ch.data == zstandard.ZstdCompressor(level=level).compress(raw)
+    import mcap.writer
+
+    sample = b"mcap chunk " * 500
+    library = getattr(mcap.writer, "zstandard")  # noqa: B009 - not exported
+    assert library.compress(sample) == zstandard.compress(sample)  # level 3
 
 
 @pytest.mark.parametrize("compression", ["zstd", "lz4", "none"])

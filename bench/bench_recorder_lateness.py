@@ -15,7 +15,9 @@ frames and 5 records a cycle) pushed in update(). Modes:
   daemon runs it.
 
 The modes alternate ``--repeat`` times; each line is one run's lateness p50/p99/max and
-overruns (the machine's noise shows as the spread between repeats of one mode). Needs
+overruns (the machine's noise shows as the spread between repeats of one mode); the last
+lines give each mode's median p99 over its runs and its growth over ``off`` (the
+figure of the issue-6 target: at most 20 us). Needs
 the RT privileges (root, or the limits of deploy/rig-daemon.service); without them the
 loop runs unprivileged and says so.
 """
@@ -23,6 +25,7 @@ loop runs unprivileged and says so.
 from __future__ import annotations
 
 import argparse
+import statistics
 import sys
 import tempfile
 import time
@@ -56,7 +59,7 @@ class _Cycle:
         pass
 
 
-def run(mode: str, seconds: float, loop_cpu: int, use_end: bool = True) -> str:
+def run(mode: str, seconds: float, loop_cpu: int, use_end: bool = True) -> tuple[str, float]:
     lc = LoopConfig(
         rate_hz=1000.0,
         sched_fifo_priority=80,
@@ -87,11 +90,12 @@ def run(mode: str, seconds: float, loop_cpu: int, use_end: bool = True) -> str:
     s = r.summary
     assert s is not None
     denied = [str(x) for x in r.rt_results if not x.ok]
-    return (
+    line = (
         f"{mode:10s} lateness p50 {s.lateness_p50_s * 1e6:4.0f} p99 "
         f"{s.lateness_p99_s * 1e6:5.0f} max {s.lateness_max_s * 1e6:6.0f} us, overruns "
         f"{r.overruns}, dropped {dropped}" + (f" (RT refused: {denied})" if denied else "")
     )
+    return line, s.lateness_p99_s
 
 
 def main() -> int:
@@ -110,9 +114,17 @@ def main() -> int:
     for m in modes:
         if m not in ("off", "thread", "process", "process-rt"):
             ap.error(f"unknown mode {m!r}")
+    p99: dict[str, list[float]] = {m: [] for m in modes}
     for _ in range(args.repeat):
         for m in modes:
-            print(run(m, args.seconds, args.loop_cpu, not args.fixed_gap), flush=True)
+            line, worst = run(m, args.seconds, args.loop_cpu, not args.fixed_gap)
+            p99[m].append(worst)
+            print(line, flush=True)
+    base = statistics.median(p99["off"]) if "off" in p99 else None
+    for m, v in p99.items():
+        med = statistics.median(v)
+        growth = f", growth over off {(med - base) * 1e6:+.0f} us" if base is not None else ""
+        print(f"{m:10s} median p99 of {len(v)} runs {med * 1e6:5.1f} us{growth}")
     return 0
 
 

@@ -355,20 +355,28 @@ def _record_encoder(fields: tuple[str, ...]) -> Callable[[int, tuple[Any, ...]],
 
 class _ZstdAtLevel:
     """Stands in for the zstandard module inside mcap.writer, which compresses every
-    chunk with ``zstandard.compress(data)`` (zstd's default level 3) and has no setting
-    for the level: the thread that writes a recording compresses at the level its
-    :class:`_McapFile` set (:func:`_use_zstd_level`); any other thread at level 3, as the
-    library would."""
+    chunk with ``zstandard.compress(data)`` (zstd's default level 3, a new compression
+    context each time) and has no setting for either: the thread that writes a
+    recording compresses at the level its :class:`_McapFile` set
+    (:func:`_use_zstd_level`), with one context it keeps; any other thread as the
+    library would. Measured (BENCHMARKS.md, recorder lateness): level 1 with a kept
+    context leaves the lateness of a control loop on the next CPU as without recording;
+    level 1 with a new context each chunk, and level 3 either way, do not."""
 
     def __init__(self) -> None:
         self._local = threading.local()
 
     def set_level(self, level: int) -> None:
-        self._local.level = level
+        if getattr(self._local, "level", None) != level:
+            self._local.level = level
+            self._local.compressor = zstandard.ZstdCompressor(level=level)
 
     def compress(self, data: bytes) -> bytes:
-        level: int = getattr(self._local, "level", 3)
-        return zstandard.ZstdCompressor(level=level).compress(data)
+        compressor = getattr(self._local, "compressor", None)
+        if compressor is None:
+            return zstandard.compress(data)
+        out: bytes = compressor.compress(data)
+        return out
 
 
 _ZSTD: Final = _ZstdAtLevel()

@@ -569,27 +569,33 @@ class _FastScan(_Scan):
                 self._walk(data)
                 self._flush_pending()
 
-    def _walk(self, data: mmap.mmap) -> None:
+    def _walk(self, data: mmap.mmap, start: int = 8, stop: int = -1) -> int:
+        """Read the records from byte ``start`` (a record's first byte) to the end;
+        with ``stop`` (a record's first byte, after ``start``), up to it only. Returns
+        ``stop`` when it got there, -1 when reading ended before (footer, torn record,
+        cut chunk)."""
         n = len(data)
-        pos = 8
+        pos = start
         while True:
+            if pos == stop:
+                return stop
             if pos + 9 > n:
                 self._torn(n, f"{n - pos} B left for a record header at byte {pos}")
-                return
+                return -1
             op, ln = _HEAD.unpack_from(data, pos)
             if ln > _RECORD_SIZE_LIMIT:
                 self._torn(
                     pos + 9, _describe(RecordLengthLimitExceeded(op, ln, _RECORD_SIZE_LIMIT))
                 )
-                return
+                return -1
             body_at = pos + 9
             end = body_at + ln
             if end > n:
                 self._torn(n, f"a record of {ln} B at byte {pos}, {n - body_at} B left")
-                return
+                return -1
             if op == _OP_CHUNK:
                 if not self._chunk(data, body_at, ln, end):
-                    return
+                    return -1
                 pos = end
                 continue
             if op == _OP_MESSAGE_INDEX:  # read through _message_indexes after its chunk
@@ -612,7 +618,7 @@ class _FastScan(_Scan):
                     if data[end : end + 8] != _MAGIC:
                         self.complete = False
                         self._torn(min(n, end + 8), "no closing magic after the footer")
-                    return
+                    return -1
                 self._record(rec)
             pos = end
 
@@ -1032,6 +1038,15 @@ def _scan_log_fast(
     path: str | Path, topics: Collection[str], cols: dict[str, dict[str, str]]
 ) -> LogScan:
     want = set(topics) | set(cols)
+    if cols and not topics:  # columns only: a long file is read on two CPUs
+        from rig.logread_split import scan_split  # here: that module imports this one
+
+        try:
+            split = scan_split(path, want, cols)
+        except LogFormatError as exc:
+            raise _Irregular(str(exc)) from exc
+        if split is not None:
+            return split
     scan = _FastScan(path, want)
     scan.run()  # raises LogFormatError: cannot open, not MCAP
     if not scan.complete and not scan.truncated_reason:
@@ -1043,8 +1058,16 @@ def _scan_log_fast(
 
 
 def _decode_fast(
-    scan: _FastScan, topics: Collection[str], cols: dict[str, dict[str, str]]
+    scan: _FastScan,
+    topics: Collection[str],
+    cols: dict[str, dict[str, str]],
+    parts: Mapping[str, TopicColumns | tuple[list[int], list[bytes]]] | None = None,
+    own: Mapping[str, TopicColumns] | None = None,
 ) -> LogScan:
+    """The scan's result; ``parts`` (rig.logread_split) holds, per topic of ``cols``, the
+    columns of the messages after the scan's own (or their raw data, when orjson would
+    not decode them), read by another process; ``own``, the columns of the scan's own
+    messages when already decoded (:func:`_topic_columns` of its sinks)."""
     for cid, lt, payload in scan.special_msgs:
         ch = scan.channels[cid]
         scan.specials.on_message(
@@ -1061,16 +1084,19 @@ def _decode_fast(
     columns: dict[str, TopicColumns] = {}
     for t, fields in cols.items():
         lts, datas = scan.sinks[t]
-        got = _orjson_columns(datas, fields) if encoding.get(t) == "json" else None
-        if got is None:  # not json, or not for orjson: decode message by message with json
-            ch = _channel_of(scan, t)
-            msgs = [
-                LogMessage(t, lt, _decode(d, ch, scan.path))
-                for lt, d in zip(lts, datas, strict=True)
-            ]
-            columns[t] = _columns_of(scan.path, t, msgs, fields)
+        if own is not None:
+            got = own[t]
         else:
-            columns[t] = TopicColumns(np.asarray(lts, dtype=np.int64), got)
+            got = _topic_columns(scan, t, lts, datas, fields, encoding.get(t))
+        part = parts.get(t) if parts else None
+        if part is not None:  # the rest of the file, read by another process
+            if not isinstance(part, TopicColumns):
+                part = _topic_columns(scan, t, part[0], part[1], fields, encoding.get(t))
+            got = TopicColumns(
+                np.concatenate((got.t_ns, part.t_ns)),
+                {f: np.concatenate((v, part.values[f])) for f, v in got.values.items()},
+            )
+        columns[t] = got
     counts = {cid: (len(tl), min(tl), max(tl)) for cid, tl in scan.times.items()}
     for cid, (k, lo, hi) in scan.index_stats.items():
         c = counts.get(cid)
@@ -1083,6 +1109,27 @@ def _decode_fast(
         columns,
         {k: bytes(v.data) for k, v in scan.attachments.items()},
     )
+
+
+def _topic_columns(
+    scan: _Scan,
+    topic: str,
+    lts: list[int],
+    datas: list[bytes],
+    fields: Mapping[str, str],
+    encoding: str | None,
+) -> TopicColumns:
+    """The columns of one topic's messages (log times ``lts``, data ``datas``): with
+    orjson when it decodes them as json does, else message by message with json."""
+    got = _orjson_columns(datas, fields) if encoding == "json" else None
+    if got is None:
+        ch = _channel_of(scan, topic)
+        msgs = [
+            LogMessage(topic, lt, _decode(d, ch, scan.path))
+            for lt, d in zip(lts, datas, strict=True)
+        ]
+        return _columns_of(scan.path, topic, msgs, fields)
+    return TopicColumns(np.asarray(lts, dtype=np.int64), got)
 
 
 def _channel_of(scan: _Scan, topic: str) -> Any:

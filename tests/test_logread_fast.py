@@ -95,7 +95,8 @@ def test_reference_log_reads_the_same(monkeypatch: pytest.MonkeyPatch) -> None:
         logread.scan_log(REFERENCE, columns=COLUMNS)
     fast = _assert_same(REFERENCE, (*REQUIRED, "/can/rx"), COLUMNS)
     assert fast.info.complete
-    assert all(len(c.t_ns) == 1961 for c in fast.columns.values())
+    cycles = len(json.loads((REFERENCE.parent / "expected.json").read_text())["t_ns"])
+    assert all(len(c.t_ns) == cycles for c in fast.columns.values())
     assert len(fast.messages["/can/rx"]) > 1000  # the frame channel was decoded too
 
 

@@ -13,6 +13,7 @@ import textwrap
 import time
 from datetime import datetime
 from pathlib import Path
+from typing import Any
 
 import pytest
 from mcap.reader import make_reader
@@ -643,3 +644,39 @@ def test_a_writer_process_that_dies_fails_the_recording(tmp_path: Path) -> None:
     assert status.state == "failed" and "lost" in status.error and "-9" in status.error
     assert rec.push(cid, T0, (1.0, 2.0)) is False
     assert len(logread.load_topic(path, "/x")["a"]) >= 100
+
+
+def test_record_encoding_reads_back_as_json_would_write_it() -> None:
+    """orjson writes the record messages; every value reads back (json.loads) as the
+    message json writes does, and what orjson refuses is written by json."""
+    import numpy as np
+
+    from rig.recorder import _ENCODER, _record_encoder, _sanitize
+
+    enc = _record_encoder(("a", "b"))
+    cases: list[tuple[Any, Any]] = [
+        (1.5, -0.0),
+        (2.8272102704404358e-05, 1e300),
+        (math.nan, math.inf),
+        (-math.inf, None),
+        (True, 7),
+        (2**63 - 1, -(2**63)),
+        (2**64 + 3, 10**30),  # beyond orjson's 64 bits: json writes them
+        ("RUNNING", "é\u2028"),
+        ("\ud800", "x"),  # a lone surrogate: json escapes it
+        (np.float64(0.1), np.int64(-3)),
+        (np.bool_(True), np.float32(0.5)),
+        (b"\x00\xff", bytearray(b"ab")),
+    ]
+    for values in cases:
+        got = enc(1, values)
+        want = _ENCODER.encode(dict(zip(("a", "b"), _sanitize(values), strict=True)))
+        assert json.loads(got) == json.loads(want), values
+        for v, back in zip(values, json.loads(got).values(), strict=True):
+            if isinstance(v, float) and math.isfinite(v):
+                assert back == v and math.copysign(1, back) == math.copysign(1, v)
+    assert enc(1, (2**64 + 3, 1)) == b'{"a":18446744073709551619,"b":1}'
+    with pytest.raises(TypeError):
+        enc(1, (object(), 1))
+    with pytest.raises(TypeError):  # a dataclass is refused, as json refuses it
+        enc(1, (RecorderConfig(), 1))

@@ -63,8 +63,10 @@ def rerecord(
     (writer thread) into ``out``: the same channels (ids, topics, schemas, metadata),
     the same message payloads at the same log times, in file order, the same
     ``config.json`` and ``rig.dbc``; the recorder writes its own status channel
-    (/rig/recorder/status), whose messages in ``src`` are left out. Checks that the
-    payloads came out byte for byte; returns ``out``."""
+    (/rig/recorder/status), whose messages in ``src`` are left out. Checks that every
+    payload reads back as the same JSON (keys in order, floats bit for bit: the
+    recorder's orjson may write a float in another form, 1e-05 as 1e-5); returns
+    ``out``."""
     from mcap.reader import make_reader
 
     from rig.recorder import (
@@ -157,8 +159,25 @@ def rerecord(
             for _, ch, m in reader.iter_messages(log_time_order=False)
             if ch.topic != RECORDER_STATUS_TOPIC
         ]
-    assert got == [(topic_of[c], t, d) for c, t, d in messages], "payloads differ"
+    want = [(topic_of[c], t, d) for c, t, d in messages]
+    assert [(c, t) for c, t, _ in got] == [(c, t) for c, t, _ in want], "messages differ"
+    assert all(
+        _exact(json.loads(a)) == _exact(json.loads(b))
+        for (_, _, a), (_, _, b) in zip(got, want, strict=True)
+    ), "payloads differ"
     return out
+
+
+def _exact(value: object) -> object:
+    """A JSON value with its floats as their hex form (so -0.0 != 0.0 and NaN == NaN)
+    and its objects as lists of items (so key order counts)."""
+    if isinstance(value, float):
+        return ("float", value.hex())
+    if isinstance(value, dict):
+        return [(k, _exact(v)) for k, v in value.items()]
+    if isinstance(value, list):
+        return [_exact(v) for v in value]
+    return value
 
 
 def build_long_log(k: int, out: Path, message_index: bool = False) -> Path:

@@ -11,7 +11,7 @@ disable, 0.1 s more; then SIGTERM to both. Only the recording's size settings di
 from the defaults (they change what is logged, not what the controller does):
 ``daemon.timing_decimation`` and ``daemon.health_decimation`` 100 (loop timing and bus
 health at 10 Hz) and one large zstd chunk per ``recorder.flush_interval_s`` of 10 s, which
-keeps the file well under 1 MB, and the watchdog thresholds (:data:`TOLERANT_WATCHDOGS`).
+keeps the file under 1 MB, and the watchdog thresholds (:data:`TOLERANT_WATCHDOGS`).
 
 Writes tests/data/replay/reference.mcap (the recording) and
 tests/data/replay/expected.json (the torques the controller produced, per cycle, taken

@@ -45,12 +45,14 @@ import base64
 import collections
 import contextlib
 import dataclasses
+import itertools
 import json
 import math
 import os
 import pickle
 import re
 import socket
+import struct
 import subprocess
 import sys
 import threading
@@ -64,6 +66,9 @@ from typing import IO, Any, Final, Literal
 import mcap.writer as _mcap_writer
 import orjson
 import zstandard
+from mcap._chunk_builder import ChunkBuilder
+from mcap.data_stream import RecordBuilder
+from mcap.records import Message, MessageIndex
 from mcap.writer import CompressionType, IndexType, Writer
 
 from rig.config import CONFIG_DIR, bounded, from_table, load_toml
@@ -405,6 +410,62 @@ setattr(_mcap_writer, "zstandard", _ZSTD)  # noqa: B010 - not exported; see _Zst
 def _use_zstd_level(level: int) -> None:
     """Compress the chunks this thread's mcap Writer closes at zstd ``level``."""
     _ZSTD.set_level(level)
+
+
+_MESSAGE_RECORD: Final = struct.Struct("<BQHIQQ")
+"""A Message record's opcode, length, channel id, sequence, log and publish time."""
+
+
+class _FastMessageIndex(MessageIndex):
+    """mcap's MessageIndex, written with one struct call instead of two per entry."""
+
+    def write(self, stream: RecordBuilder) -> None:
+        recs = self.records
+        n = len(recs)
+        stream.write(
+            struct.pack(
+                f"<BQHI{2 * n}Q",
+                0x07,  # MessageIndex
+                6 + 16 * n,
+                self.channel_id,
+                16 * n,
+                *itertools.chain.from_iterable(recs),
+            )
+        )
+
+
+class _FastChunkBuilder(ChunkBuilder):
+    """mcap's ChunkBuilder, the same bytes with less Python per message: the Message
+    record goes out in two writes instead of seven, and its index in one
+    (tests/test_recorder.py compares whole files with the library's builder)."""
+
+    def add_message(self, message: Message) -> None:
+        t = message.log_time
+        if self.num_messages == 0 or t < self.message_start_time:
+            self.message_start_time = t
+        if t > self.message_end_time:
+            self.message_end_time = t
+        cid = message.channel_id
+        index = self.message_indices.get(cid)
+        if index is None:
+            index = self.message_indices[cid] = _FastMessageIndex(channel_id=cid, records=[])
+        out = self.record_writer
+        index.records.append((t, out.count))
+        self.num_messages += 1
+        data = message.data
+        out.write(
+            _MESSAGE_RECORD.pack(
+                0x05, 22 + len(data), cid, message.sequence, t, message.publish_time
+            )
+        )
+        out.write(data)
+
+
+def _use_fast_chunks(writer: Writer) -> None:
+    """Give an mcap Writer the :class:`_FastChunkBuilder` (it has no setting for its
+    chunk builder; the attribute is the library's, pinned in pyproject.toml)."""
+    if getattr(writer, "_Writer__chunk_builder", None) is not None:
+        writer._Writer__chunk_builder = _FastChunkBuilder()  # type: ignore[attr-defined]
 
 
 _COMPRESSION: Final = {
@@ -1148,6 +1209,7 @@ class _McapFile:
             if config.message_index
             else IndexType.CHUNK | IndexType.ATTACHMENT | IndexType.METADATA,
         )
+        _use_fast_chunks(self.writer)
         self.mcap_ids: list[int] = [0]
         self.encoders: list[Callable[[int, tuple[Any, ...]], bytes] | None] = [None]
         for spec in self.specs:

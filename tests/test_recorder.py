@@ -680,3 +680,43 @@ def test_record_encoding_reads_back_as_json_would_write_it() -> None:
         enc(1, (object(), 1))
     with pytest.raises(TypeError):  # a dataclass is refused, as json refuses it
         enc(1, (RecorderConfig(), 1))
+
+
+@pytest.mark.parametrize("index", ["all", "chunk"])
+def test_the_fast_chunk_builder_writes_the_librarys_bytes(index: str) -> None:
+    """rig.recorder's chunk builder gives mcap's Writer byte for byte the file the
+    library's own builder gives."""
+    import io
+
+    from mcap.writer import CompressionType, IndexType, Writer
+
+    from rig.recorder import _FastChunkBuilder, _use_fast_chunks
+
+    def write(fast: bool) -> bytes:
+        out = io.BytesIO()
+        w = Writer(
+            out,
+            chunk_size=2**62,
+            compression=CompressionType.ZSTD,
+            index_types=IndexType.ALL if index == "all" else IndexType.CHUNK,
+        )
+        if fast:
+            _use_fast_chunks(w)
+            assert isinstance(getattr(w, "_Writer__chunk_builder"), _FastChunkBuilder)  # noqa: B009
+        w.start(profile="", library="t")
+        sid = w.register_schema("t.A", "jsonschema", b"{}")
+        ids = [w.register_channel(f"/c{i}", "json", sid, {"k": str(i)}) for i in range(3)]
+        rng = random.Random(5)
+        for k in range(3000):
+            t = 10**18 + k * 1000 + rng.randrange(-3000, 3000)  # not in order
+            w.add_message(ids[k % 3], t, rng.randbytes(rng.randrange(0, 40)), t - 7, k % 11)
+            if k % 700 == 699:
+                w.flush()
+        w.add_metadata("m", {"a": "b"})
+        w.add_attachment(1, 2, "x.txt", "text/plain", b"hello")
+        w.finish()
+        return out.getvalue()
+
+    fast, stock = write(True), write(False)
+    assert fast == stock
+    assert len(fast) > 10_000

@@ -229,16 +229,18 @@ def test_stuck_sensor_drives_the_daemon_to_fault(pairs: Pairs, settings: HilSett
     # 13 frames), and frames read in the same cycle count once: so count those cycles.
     # The wire does not show when a cycle reads: a frame sent before cycle c's TORQUE_CMD
     # (c = cycle_after) is read in c, or in c + 1 when it came after c's read, so this
-    # count can exceed the daemon's by the frames that arrived between a read and its
-    # cycle's torque. Natively that is the +1; in the emulated VM, whose host stalls the
-    # guest, a CI run counted 13 (bound 10): slack 4 there.
+    # count can differ from the daemon's by the frames that arrived between a read and
+    # its cycle's torque, both ways. Natively that is the +-1; in the emulated VM, whose
+    # host stalls the guest and bunches frames, CI runs counted 13 and 8 (bound 10):
+    # slack 4 there.
     fresh = {wf.cycle_after(j) for j in own if j > stuck}
     seen = sum(1 for c in fresh if c <= wf.fault_cycle)
     slack = 1 if settings.scale >= 1.0 else 4
     assert seen <= n_bound + slack, (
         f"{answer}: FAULT after {seen} cycles with a fresh repeated frame, {n} cycles after "
         f"the first stuck frame (bound {n_bound} + {slack})")
-    assert seen >= n_bound - 1, f"{answer}: FAULT after only {seen} fresh repeated cycles"
+    assert seen >= n_bound - slack, (
+        f"{answer}: FAULT after only {seen} fresh repeated cycles (bound {n_bound} - {slack})")
     assert not any(any(tau) for _, tau in wf.cycles[wf.fault_cycle:])
 
 

@@ -150,7 +150,7 @@ class RecorderConfig:
     """With :meth:`Recorder.align_to_loop`: the writer thread (or, with the writer
     process, the shipper thread) works only from this long after a loop deadline (the
     cycle's read, update and write are done by then) ..."""
-    loop_gap_before_s: float = bounded(ge=0.0, le=0.1, unit="s", default=4.5e-4)
+    loop_gap_before_s: float = bounded(ge=0.0, le=0.1, unit="s", default=3e-4)
     """... until this long before the next deadline (the loop wakes up to spin then)."""
     writer: str = bounded(choices=("process", "thread"), default="process")
     """Where messages are encoded and written. ``process``: in a child process

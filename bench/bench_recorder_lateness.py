@@ -1,7 +1,7 @@
 """Lateness of a 1 kHz RT loop that pushes the recorder's mix, per recorder mode (issue 6).
 
     .venv/bin/python bench/bench_recorder_lateness.py [--seconds 10] [--repeat 2]
-        [--modes off,thread,process,process-rt] [--loop-cpu 1]
+        [--modes off,thread,process,process-rt] [--loop-cpu 1] [--recorder KEY=VALUE ...]
 
 The loop is rig.loop.Loop with SCHED_FIFO 80 on ``--loop-cpu``, mlockall, 1 us timer
 slack and a 100 us switch interval (what config/loop.toml and deploy/rig-daemon.service
@@ -29,12 +29,17 @@ import statistics
 import sys
 import tempfile
 import time
+import tomllib
+from collections.abc import Mapping
 from pathlib import Path
+from typing import Any
 
 sys.path.insert(0, str(Path(__file__).parent))
 
 from bench_recorder import Mix
 
+from rig.config import from_table
+from rig.errors import ConfigError
 from rig.loop import Loop
 from rig.recorder import Recorder, RecorderConfig
 from rig.rt import LoopConfig
@@ -59,7 +64,13 @@ class _Cycle:
         pass
 
 
-def run(mode: str, seconds: float, loop_cpu: int, use_end: bool = True) -> tuple[str, float]:
+def run(
+    mode: str,
+    seconds: float,
+    loop_cpu: int,
+    use_end: bool = True,
+    recorder: Mapping[str, Any] | None = None,
+) -> tuple[str, float]:
     lc = LoopConfig(
         rate_hz=1000.0,
         sched_fifo_priority=80,
@@ -72,7 +83,8 @@ def run(mode: str, seconds: float, loop_cpu: int, use_end: bool = True) -> tuple
         rec: Recorder | None = None
         mix: Mix | None = None
         if mode != "off":
-            rec = Recorder(RecorderConfig(writer="thread" if mode == "thread" else "process"))
+            table = {**(recorder or {}), "writer": "thread" if mode == "thread" else "process"}
+            rec = Recorder(from_table(RecorderConfig, table, "--recorder"))
             mix = Mix(rec)
         loop = Loop(_Cycle(mix), lc, max_cycles=int(seconds * 1000))
         if rec is not None:
@@ -105,11 +117,32 @@ def main() -> int:
     ap.add_argument("--modes", default="off,thread,process,process-rt")
     ap.add_argument("--loop-cpu", type=int, default=1)
     ap.add_argument(
+        "--recorder",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="a [recorder] setting for the recorder modes (TOML value), e.g. "
+        "loop_gap_before_s=4.5e-4, fsync=true, zstd_level=3; repeatable",
+    )
+    ap.add_argument(
         "--fixed-gap",
         action="store_true",
         help="align to the fixed gap only, not to the end of each cycle",
     )
     args = ap.parse_args()
+    recorder: dict[str, Any] = {}
+    for item in args.recorder:
+        key, sep, value = item.partition("=")
+        if not sep:
+            ap.error(f"--recorder {item!r}: expected KEY=VALUE")
+        try:
+            recorder[key.strip()] = tomllib.loads(f"v = {value}")["v"]
+        except tomllib.TOMLDecodeError as exc:
+            ap.error(f"--recorder {item!r}: {value!r} is not a TOML value: {exc}")
+    try:
+        from_table(RecorderConfig, recorder, "--recorder")
+    except ConfigError as exc:
+        ap.error(str(exc))
     modes = [m.strip() for m in args.modes.split(",") if m.strip()]
     for m in modes:
         if m not in ("off", "thread", "process", "process-rt"):
@@ -117,7 +150,7 @@ def main() -> int:
     p99: dict[str, list[float]] = {m: [] for m in modes}
     for _ in range(args.repeat):
         for m in modes:
-            line, worst = run(m, args.seconds, args.loop_cpu, not args.fixed_gap)
+            line, worst = run(m, args.seconds, args.loop_cpu, not args.fixed_gap, recorder)
             p99[m].append(worst)
             print(line, flush=True)
     base = statistics.median(p99["off"]) if "off" in p99 else None

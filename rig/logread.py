@@ -839,17 +839,10 @@ class _FastScan(_Scan):
         starts = np.concatenate(([0], np.cumsum(sizes)[:-1]))[nonempty]
         lo = np.minimum.reduceat(lts, starts).tolist()
         hi = np.maximum.reduceat(lts, starts).tolist()
-        stats = self.index_stats
         for c, k, a, b in zip(
             cids[nonempty].tolist(), sizes[nonempty].tolist(), lo, hi, strict=True
         ):
-            st = stats.get(c)
-            if st is None:
-                stats[c] = [k, a, b]
-            else:
-                st[0] += k
-                st[1] = min(st[1], a)
-                st[2] = max(st[2], b)
+            add_stat(self.index_stats, c, k, a, b)
         # the data of the wanted and the special channels, in file order
         present = set(cids[nonempty].tolist())
         by_sink: dict[int, tuple[tuple[list[int], list[bytes]], list[int]]] = {}
@@ -964,6 +957,18 @@ def _check_chunk_index(data: mmap.mmap, at: int, ln: int) -> None:
         raise _Irregular("chunk index compression name") from exc
 
 
+def add_stat(into: dict[int, list[int]], cid: int, count: int, first: int, last: int) -> None:
+    """Add ``count`` messages of channel ``cid`` logged from ``first`` to ``last`` [ns]
+    to the per-channel [count, first, last] in ``into``."""
+    st = into.get(cid)
+    if st is None:
+        into[cid] = [count, first, last]
+    else:
+        st[0] += count
+        st[1] = min(st[1], first)
+        st[2] = max(st[2], last)
+
+
 def _split_at(gaps: list[tuple[int, int]], cuts: list[int]) -> list[tuple[int, int]]:
     """``gaps`` (sorted, disjoint [a, b) ranges) split at every point of ``cuts``
     (sorted) strictly inside one."""
@@ -1049,8 +1054,6 @@ def _scan_log_fast(
             return split
     scan = _FastScan(path, want)
     scan.run()  # raises LogFormatError: cannot open, not MCAP
-    if not scan.complete and not scan.truncated_reason:
-        scan.truncated_reason = "file has no footer"
     try:
         return _decode_fast(scan, topics, cols)
     except LogFormatError as exc:  # the library reader raises it, for the first in file order
@@ -1068,6 +1071,8 @@ def _decode_fast(
     columns of the messages after the scan's own (or their raw data, when orjson would
     not decode them), read by another process; ``own``, the columns of the scan's own
     messages when already decoded (:func:`_topic_columns` of its sinks)."""
+    if not scan.complete and not scan.truncated_reason:
+        scan.truncated_reason = "file has no footer"
     for cid, lt, payload in scan.special_msgs:
         ch = scan.channels[cid]
         scan.specials.on_message(

@@ -154,8 +154,6 @@ def _decoded(
     parts: dict[str, Any] | None,
     own: dict[str, lr.TopicColumns] | None = None,
 ) -> lr.LogScan:
-    if not scan.complete and not scan.truncated_reason:
-        scan.truncated_reason = "file has no footer"
     return lr._decode_fast(scan, (), cols, parts, own)
 
 
@@ -236,13 +234,7 @@ def _child_part(
 def _add_stats(into: dict[int, list[int]], more: dict[int, list[int]]) -> None:
     """Per channel [count, first, last log time], summed."""
     for cid, (k, lo, hi) in more.items():
-        st = into.get(cid)
-        if st is None:
-            into[cid] = [k, lo, hi]
-        else:
-            st[0] += k
-            st[1] = min(st[1], lo)
-            st[2] = max(st[2], hi)
+        lr.add_stat(into, cid, k, lo, hi)
 
 
 def _merge(scan: lr._FastScan, part: dict[str, Any]) -> dict[str, Any]:

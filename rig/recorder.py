@@ -383,9 +383,9 @@ class _ZstdAtLevel:
     context each time) and has no setting for either: the thread that writes a
     recording compresses at the level its :class:`_McapFile` set
     (:func:`_use_zstd_level`), with one context it keeps; any other thread as the
-    library would. Measured (BENCHMARKS.md, recorder lateness): level 1 with a kept
-    context leaves the lateness of a control loop on the next CPU as without recording;
-    level 1 with a new context each chunk, and level 3 either way, do not."""
+    library would. Measured (BENCHMARKS.md, recorder lateness): the library's level 3
+    with a new context per chunk raised the lateness p99 of a control loop on the next
+    CPU by about 100 us; level 1 with a kept context by far less."""
 
     def __init__(self) -> None:
         self._local = threading.local()
@@ -1221,6 +1221,8 @@ class _McapFile:
         self.last_flush = self.last_status = time.monotonic()
 
     def open(self) -> None:
+        """Start the file; called on the thread that then writes and closes it."""
+        _use_zstd_level(self.config.zstd_level)  # this thread's chunks, at this level
         ctx, w = self.context, self.writer
         w.start(profile="", library="rig.recorder")
         schema_ids: dict[tuple[str, str], int] = {}
@@ -1339,7 +1341,6 @@ class _McapFile:
 
     def _close_chunk(self) -> None:
         """Close the open chunk and hand it to the OS (and to disk when fsync is on)."""
-        _use_zstd_level(self.config.zstd_level)  # this thread's chunks, at this level
         self.writer.flush()  # type: ignore[no-untyped-call]
         if self.config.fsync:
             os.fsync(self.stream.fileno())
@@ -1382,7 +1383,6 @@ class _McapFile:
         )
         if self.chunk_bytes:
             c.chunks += 1
-        _use_zstd_level(self.config.zstd_level)
         self.writer.finish()  # type: ignore[no-untyped-call]
         c.durable = c.written
         self.stream.flush()

@@ -5,18 +5,15 @@ process reads the rest itself, with the same result."""
 
 from __future__ import annotations
 
-import importlib.util
-import os
-import struct
 from collections.abc import Iterator
 from pathlib import Path
-from types import ModuleType
 from typing import Any
 
 import pytest
 from mcap.writer import CompressionType, IndexType, Writer
 from test_logread_fast import SMALL_COLUMNS, T0, _assert_same
 from test_logread_fast import _small as _small_recording
+from test_logread_index import _bench, _records
 
 from rig import logread, logread_split
 from rig.replay import COLUMNS, load_replay_log, replay
@@ -25,19 +22,11 @@ ROOT = Path(__file__).parents[1]
 TOPICS = ("/a",)
 
 
-def _bench() -> ModuleType:
-    spec = importlib.util.spec_from_file_location(
-        "bench_replay", ROOT / "bench" / "bench_replay.py"
-    )
-    assert spec is not None and spec.loader is not None
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
 @pytest.fixture()
 def splits(monkeypatch: pytest.MonkeyPatch) -> Iterator[dict[str, int]]:
     """Split every file (however small) and count forks and merged child parts."""
+    if logread_split.cpus_available() < 2:
+        pytest.skip("one CPU: the reader does not split")
     seen = {"forks": 0, "merged": 0}
     fork, merge = logread_split._fork, logread_split._merge
 
@@ -95,8 +84,6 @@ def _one_pass(path: Path, cols: dict[str, dict[str, str]], mp: pytest.MonkeyPatc
 def test_long_logs_read_on_two_cpus_as_in_one_pass(
     long_pair: tuple[Path, Path], splits: dict[str, int], monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    if len(os.sched_getaffinity(0)) < 2:
-        pytest.skip("one CPU: the reader does not split")
     for path in long_pair:
         got = logread._scan_log_fast(path, (), COLUMNS)
         _same(got, _one_pass(path, COLUMNS, monkeypatch))
@@ -107,21 +94,8 @@ def test_long_logs_read_on_two_cpus_as_in_one_pass(
 
 
 def test_split_reads_as_the_library_reads(small_log: Path, splits: dict[str, int]) -> None:
-    if len(os.sched_getaffinity(0)) < 2:
-        pytest.skip("one CPU: the reader does not split")
     _assert_same(small_log, (), SMALL_COLUMNS)
     assert splits["merged"] == 1
-
-
-def _records(data: bytes) -> list[tuple[int, int, int]]:
-    out, pos = [], 8
-    while pos + 9 <= len(data):
-        op, ln = struct.unpack_from("<BQ", data, pos)
-        out.append((op, pos, pos + 9 + ln))
-        if op == 0x02:
-            break
-        pos += 9 + ln
-    return out
 
 
 @pytest.mark.parametrize("where", [0.3, 0.5, 0.7, 0.99])
@@ -132,6 +106,7 @@ def test_a_cut_file_reads_the_same(
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(data[: int(len(data) * where)])
     _assert_same(cut, (), SMALL_COLUMNS)
+    assert splits["forks"] == 1
 
 
 @pytest.mark.parametrize("which", ["second", "middle", "last"])
@@ -148,6 +123,7 @@ def test_a_corrupted_chunk_reads_the_same(
     bad.write_bytes(bytes(data))
     fast = _assert_same(bad, (), SMALL_COLUMNS)
     assert fast.info.truncated_reason.startswith("last chunk is incomplete")
+    assert splits["forks"] == 1
 
 
 def test_a_failing_child_leaves_the_rest_to_this_process(

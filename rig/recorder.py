@@ -468,6 +468,28 @@ def _use_fast_chunks(writer: Writer) -> None:
         writer._Writer__chunk_builder = _FastChunkBuilder()  # type: ignore[attr-defined]
 
 
+RECORDER_THREAD_STACK_BYTES: Final = 512 * 1024
+"""Stack of the recorder's own thread (shipper or writer) [bytes]. The default is the
+stack ulimit, 8 MiB here, and under the daemon's ``mlockall(MCL_FUTURE)`` the kernel
+populates and locks all of it when the thread starts: 2.5 ms against 0.4 ms for 256
+KiB (measured, docs/logging.md). The thread needs little: pickle, orjson and the mcap
+writer recurse over flat tuples."""
+
+_STACK_LOCK: Final = threading.Lock()
+
+
+def _start_small_stack(thread: threading.Thread) -> None:
+    """Start ``thread`` with :data:`RECORDER_THREAD_STACK_BYTES` of stack.
+    ``threading.stack_size`` is process-wide: it is set only around this start, under a
+    lock, and restored at once."""
+    with _STACK_LOCK:
+        old = threading.stack_size(RECORDER_THREAD_STACK_BYTES)
+        try:
+            thread.start()
+        finally:
+            threading.stack_size(old)
+
+
 _COMPRESSION: Final = {
     "zstd": CompressionType.ZSTD,
     "lz4": CompressionType.LZ4,
@@ -798,7 +820,7 @@ class Recorder:
                 self._thread = threading.Thread(
                     target=self._run, args=(stream, context), name="rig-recorder", daemon=True
                 )
-            self._thread.start()
+            _start_small_stack(self._thread)
             return p
 
     def _keep_off_loop_cpus(self, pid: int) -> tuple[RtResult, ...]:

@@ -720,3 +720,20 @@ def test_the_fast_chunk_builder_writes_the_librarys_bytes(index: str) -> None:
     fast, stock = write(True), write(False)
     assert fast == stock
     assert len(fast) > 10_000
+
+
+def test_recorder_thread_stack_setting_is_restored(tmp_path: Path) -> None:
+    """The recorder starts its thread with a small stack (a locked 8 MiB stack costs the
+    daemon milliseconds under mlockall) and leaves the process-wide setting as it was."""
+    import threading
+
+    from rig import recorder as recorder_mod
+
+    before = threading.stack_size()
+    rec = Recorder(RecorderConfig(writer="thread"))
+    cid = rec.register_channel("/x", "rig.X", ["a"])
+    rec.start(tmp_path / "a.mcap")
+    assert rec.push(cid, 1, (1.0,))
+    assert threading.stack_size() == before
+    assert rec.stop().written == 1
+    assert recorder_mod.RECORDER_THREAD_STACK_BYTES >= 256 * 1024

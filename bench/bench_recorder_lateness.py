@@ -67,6 +67,9 @@ from rig.loop import Loop
 from rig.recorder import Recorder, RecorderConfig, RecorderStatus
 from rig.rt import LoopConfig
 
+ALL_CPUS = frozenset(os.sched_getaffinity(0))
+"""Taken at import, before a run: the loop pins the main thread to its CPU."""
+
 
 def _loop_config(loop_cpu: int) -> LoopConfig:
     return LoopConfig(
@@ -182,9 +185,12 @@ def _toggle(
     """Start the recorder at the start of every odd segment, stop it at its end (never
     with ``control``), each recording's final status into ``statuses``. Runs off the
     loop's CPU; sleeps between the segment boundaries."""
-    others = os.sched_getaffinity(0) - {loop_cpu}
+    others = ALL_CPUS - {loop_cpu}
     if others:
         os.sched_setaffinity(0, others)
+    # a thread inherits its creator's policy: after a first run the main thread is the
+    # loop's SCHED_FIFO thread, and this one must not be
+    os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
     while not loop.running:
         time.sleep(0.001)
     t0 = loop.t0_ns

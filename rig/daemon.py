@@ -919,7 +919,7 @@ class Daemon:
                 self.iface.cleanup()
             finally:
                 self._configured = False
-        self.recorder.stop()
+        self.recorder.close()
 
     # -- the handoff (any thread but the loop) ------------------------------------------
     def submit(self, request: Request) -> LoopCommand:

@@ -662,7 +662,7 @@ class PlantSimulator:
                 session.close()
             self.iface.cleanup()
         finally:
-            self.recorder.stop()
+            self.recorder.close()
 
     def _open_commands(self) -> None:
         ch = self.setup.bus.channel

@@ -504,6 +504,9 @@ class Recorder:
     mapping) are stored in every file this recorder writes, as attachments
     ``rig.dbc`` and ``config.json`` and as metadata ``rig.config``; :meth:`start` may
     replace them. Register channels before the first :meth:`start`.
+
+    With ``writer = "process"`` the writer process of a recording that stopped cleanly
+    serves the next one too (:meth:`_spawn_writer`); :meth:`close` ends it.
     """
 
     def __init__(
@@ -537,6 +540,9 @@ class Recorder:
         self._writer_rt: tuple[RtResult, ...] = ()
         self.writer_pid = 0
         """Process id of the newest writer process (0: none started yet)."""
+        self._idle_writer: tuple[subprocess.Popen[bytes], Link] | None = None
+        """The writer process of the last recording that stopped cleanly, waiting for
+        the next set-up (see :meth:`start`); None when there is none."""
         self.ship_rt_results: tuple[RtResult, ...] = ()
         """What the operating system said to the shipper thread's real-time settings
         (see :meth:`align_to_loop`); empty until a recording with the writer process
@@ -857,18 +863,45 @@ class Recorder:
         )
 
     def _spawn_writer(self, context: _FileContext) -> tuple[subprocess.Popen[bytes], Link]:
-        """Start ``python -m rig.recorder_proc`` and send it the set-up."""
-        ours, theirs = socket.socketpair()
+        """The writer process for a new recording, sent its set-up: the idle one of the
+        previous recording when it is still alive, else a new ``python -m
+        rig.recorder_proc``. A new process imports the mcap and zstd modules for about
+        0.3 s of CPU at whatever phase of the control loop; on the 2-vCPU VM that made
+        the loop's p99 2-3 ms for half a second after an operator's start (BENCHMARKS.md,
+        "transients"), so a process once started serves every later recording."""
         try:
             setup = pickle.dumps(
                 ("setup", self.config, self.channels, context), protocol=pickle.HIGHEST_PROTOCOL
             )
         except Exception as exc:
-            ours.close()
-            theirs.close()
             self._state = "failed"
             self._error = f"recording set-up cannot be sent to the writer process: {exc}"
             raise InitializationError(self._error) from exc
+        idle, self._idle_writer = self._idle_writer, None
+        if idle is not None:
+            proc, link = idle
+            if proc.poll() is None:
+                try:
+                    link.send_bytes(setup)
+                    return proc, link
+                except OSError:
+                    pass  # it went away meanwhile: a new one below
+            _end_writer(proc, link, 1.0)
+        proc, link = self._new_writer()
+        try:
+            link.send_bytes(setup)
+        except OSError as exc:
+            link.close()
+            proc.kill()
+            proc.wait()
+            self._state = "failed"
+            self._error = f"the writer process did not take its set-up: {exc}"
+            raise InitializationError(self._error) from exc
+        return proc, link
+
+    def _new_writer(self) -> tuple[subprocess.Popen[bytes], Link]:
+        """Start ``python -m rig.recorder_proc`` on its end of a new socket pair."""
+        ours, theirs = socket.socketpair()
         try:
             proc = subprocess.Popen(
                 [sys.executable, "-m", "rig.recorder_proc", str(theirs.fileno())],
@@ -884,17 +917,19 @@ class Recorder:
             theirs.close()
         self._writer_rt = self._keep_off_loop_cpus(proc.pid)
         self.writer_pid = proc.pid
-        link = Link(ours)
-        try:
-            link.send_bytes(setup)
-        except OSError as exc:
-            link.close()
-            proc.kill()
-            proc.wait()
-            self._state = "failed"
-            self._error = f"the writer process did not take its set-up: {exc}"
-            raise InitializationError(self._error) from exc
-        return proc, link
+        return proc, Link(ours)
+
+    def close(self, timeout_s: float = 30.0) -> RecorderStatus:
+        """Stop recording (see :meth:`stop`) and end the idle writer process; returns
+        the last status. The recorder may start again afterwards (with a new writer
+        process). Without it the idle writer ends when this process does (it reads end
+        of file on its socket)."""
+        status = self.stop(timeout_s)
+        with self._lock:
+            idle, self._idle_writer = self._idle_writer, None
+        if idle is not None:
+            _end_writer(*idle, timeout_s)
+        return status
 
     def stop(self, timeout_s: float = 30.0) -> RecorderStatus:
         """Stop accepting, write what is queued, finish the file; returns the status.
@@ -1022,12 +1057,10 @@ class Recorder:
         except (OSError, EOFError) as exc:
             self._writer_lost(proc, link, exc)
         finally:
-            link.close()
-            try:
-                proc.wait(self._stop_timeout_s)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+            if self._state == "stopped" and proc.poll() is None:
+                self._idle_writer = (proc, link)  # it waits for the next set-up
+            else:
+                _end_writer(proc, link, self._stop_timeout_s)
 
     def _pickle_batch(self, items: list[tuple[int, int, tuple[Any, ...]]]) -> bytes:
         """One batch message; a tuple that cannot be pickled is counted invalid."""
@@ -1116,6 +1149,17 @@ class Recorder:
         """(deadline 0 [ns, monotonic], period [ns]) of the aligned loop; (0, 0) if none."""
         phase = self._phase
         return (phase[0](), phase[1]) if phase is not None else (0, 0)
+
+
+def _end_writer(proc: subprocess.Popen[bytes], link: Link, timeout_s: float) -> None:
+    """Close the socket to a writer process (it finishes and exits on end of file) and
+    reap it; killed after ``timeout_s`` [s]."""
+    link.close()
+    try:
+        proc.wait(timeout_s)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
 
 
 SHIP_PRIORITY_BELOW_LOOP: Final = 10

@@ -13,10 +13,13 @@ two cycles, like the writer thread (:meth:`rig.recorder.Recorder.align_to_loop`)
 the 2-vCPU development machines, work on one CPU while the loop wakes on the other
 delays the loop measurably even when the two share nothing (BENCHMARKS.md).
 
-It ends when it receives ``stop`` (it finishes the file and reports ``stopped``) or
-when the recording process goes away (end of file on the socket: it finishes the file
-with everything it has received, so a SIGKILL of the daemon alone loses only the
-messages still queued in the daemon). SIGINT and SIGTERM are ignored: a Ctrl-C in the
+A recording ends when it receives ``stop`` (it finishes the file and reports
+``stopped``) or when the recording process goes away (end of file on the socket: it
+finishes the file with everything it has received, so a SIGKILL of the daemon alone
+loses only the messages still queued in the daemon). After ``stopped`` it waits for the
+next recording's set-up on the same socket, so an operator's start while the control
+loop runs forks and imports nothing; it exits on end of file (``Recorder.close``, or
+the recording process gone). SIGINT and SIGTERM are ignored: a Ctrl-C in the
 terminal or systemd's stop reaches the whole process group, and the writer must
 outlive its daemon long enough to write the footer. A write error (a full disk) is
 reported as ``failed`` with its text and ends the process with status 1.
@@ -68,17 +71,36 @@ def _linger(link: Link, timeout_s: float = 300.0) -> None:
         link.drain(timeout_s)
 
 
-def serve(link: Link) -> int:
-    """Run one recording from the set-up message to the end; returns the exit status."""
-    setup = link.recv(None)
-    if not (isinstance(setup, tuple) and len(setup) == 4 and setup[0] == "setup"):
-        sys.stderr.write(f"rig.recorder_proc: expected a set-up message, got {setup!r:.200}\n")
-        return 2
+def serve_all(link: Link) -> int:
+    """Serve recordings one after the other until the recording process closes its end
+    (exit status 0) or a recording fails (its status). The first set-up's
+    ``writer_nice`` applies to the process from then on."""
+    niced = False
+    while True:
+        try:
+            setup = link.recv(None)
+        except EOFError:
+            return 0  # no further recording
+        if not (isinstance(setup, tuple) and len(setup) == 4 and setup[0] == "setup"):
+            sys.stderr.write(
+                f"rig.recorder_proc: expected a set-up message, got {setup!r:.200}\n"
+            )
+            return 2
+        config = setup[1]
+        if not niced and isinstance(config, RecorderConfig) and config.writer_nice:
+            with contextlib.suppress(OSError):
+                os.nice(config.writer_nice)
+        niced = True
+        code = serve(link, setup)
+        if code:
+            return code
+
+
+def serve(link: Link, setup: tuple[Any, ...]) -> int:
+    """Run one recording from its set-up message to the end; returns the exit status
+    (0: the file is finished and ``stopped`` reported)."""
     _, config, specs, context = setup
     assert isinstance(config, RecorderConfig) and isinstance(context, _FileContext)
-    if config.writer_nice:
-        with contextlib.suppress(OSError):
-            os.nice(config.writer_nice)
     counters = _Counters()
     dropped = depth = 0
     try:
@@ -132,6 +154,15 @@ def serve(link: Link) -> int:
     return 0
 
 
+def _drop_realtime() -> None:
+    """Run SCHED_OTHER whatever the starting thread ran: a child inherits its parent
+    thread's policy, and a recorder started from a SCHED_FIFO thread would otherwise
+    give the writer the loop's priority on its CPU."""
+    with contextlib.suppress(OSError, AttributeError):
+        if os.sched_getscheduler(0) != os.SCHED_OTHER:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point: ``python -m rig.recorder_proc FD``."""
     args = sys.argv[1:] if argv is None else argv
@@ -140,9 +171,10 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    _drop_realtime()
     link = Link(socket.socket(fileno=int(args[0])))
     try:
-        return serve(link)
+        return serve_all(link)
     finally:
         link.close()
 

@@ -737,3 +737,92 @@ def test_recorder_thread_stack_setting_is_restored(tmp_path: Path) -> None:
     assert threading.stack_size() == before
     assert rec.stop().written == 1
     assert recorder_mod.RECORDER_THREAD_STACK_BYTES >= 256 * 1024
+
+
+def _process_gone(pid: int) -> bool:
+    """The process has exited (reaped, or a zombie)."""
+    try:
+        with open(f"/proc/{pid}/stat") as fh:
+            return fh.read().rsplit(")", 1)[1].split()[0] == "Z"
+    except FileNotFoundError:
+        return True
+
+
+def test_one_writer_process_serves_consecutive_recordings(tmp_path: Path) -> None:
+    """After a clean stop the writer process waits for the next recording: a second
+    start forks nothing (the same pid) and both files are complete; close() ends it."""
+    rec = Recorder(RecorderConfig(chunk_size=1024))
+    cid = rec.register_channel("/x", "t.X", ["a", "b"])
+    pids = []
+    for name in ("a.mcap", "b.mcap", "c.mcap"):
+        rec.start(tmp_path / name)
+        pids.append(rec.writer_pid)
+        for i in range(50):
+            assert rec.push(cid, T0 + i, (float(i), 1.0))
+        st = rec.stop()
+        assert st.state == "stopped" and st.written == 50 and st.dropped == 0
+        assert not _process_gone(rec.writer_pid)  # idle, not exited
+    assert pids[0] == pids[1] == pids[2]
+    for name in ("a.mcap", "b.mcap", "c.mcap"):
+        info = logread.read_info(tmp_path / name)
+        assert info.complete and logread.load_topic(tmp_path / name, "/x")["a"].size == 50
+    assert rec.close().state == "stopped"
+    _wait(lambda: _process_gone(pids[0]))
+    # and the recorder starts again after close(), with a new process
+    rec.start(tmp_path / "d.mcap")
+    assert rec.writer_pid != pids[0]
+    rec.push(cid, T0, (1.0, 2.0))
+    assert rec.close().written == 1
+    assert logread.read_info(tmp_path / "d.mcap").complete
+
+
+def test_a_dead_idle_writer_is_replaced_at_the_next_start(tmp_path: Path) -> None:
+    """The idle writer process killed between two recordings: the next start spawns a
+    new one and records as usual; a recorder dropped without close() lets its idle
+    writer exit (end of file on the socket)."""
+    rec = Recorder(RecorderConfig())
+    cid = rec.register_channel("/x", "t.X", ["a", "b"])
+    rec.start(tmp_path / "a.mcap")
+    rec.stop()
+    first = rec.writer_pid
+    os.kill(first, signal.SIGKILL)
+    _wait(lambda: _process_gone(first))
+    rec.start(tmp_path / "b.mcap")
+    assert rec.writer_pid != first
+    assert rec.push(cid, T0, (1.0, 2.0))
+    st = rec.stop()
+    assert st.state == "stopped" and st.written == 1
+    second = rec.writer_pid
+    del rec
+    import gc
+
+    gc.collect()
+    _wait(lambda: _process_gone(second))
+
+
+def test_writer_process_drops_an_inherited_realtime_policy(tmp_path: Path) -> None:
+    """A recording started from a SCHED_FIFO thread (a child inherits its parent
+    thread's policy) still gets a SCHED_OTHER writer process."""
+    import threading
+
+    rec = Recorder(RecorderConfig())
+    rec.register_channel("/x", "t.X", ["a"])
+    out: dict[str, Any] = {}
+
+    def start_as_fifo() -> None:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(5))
+        except PermissionError:
+            out["skip"] = True
+            return
+        rec.start(tmp_path / "a.mcap")
+
+    t = threading.Thread(target=start_as_fifo)
+    t.start()
+    t.join()
+    if out.get("skip"):
+        pytest.skip("SCHED_FIFO not permitted here")
+    try:
+        _wait(lambda: os.sched_getscheduler(rec.writer_pid) == os.SCHED_OTHER)
+    finally:
+        rec.close()

@@ -471,8 +471,8 @@ def _use_fast_chunks(writer: Writer) -> None:
 RECORDER_THREAD_STACK_BYTES: Final = 512 * 1024
 """Stack of the recorder's own thread (shipper or writer) [bytes]. The default is the
 stack ulimit, 8 MiB here, and under the daemon's ``mlockall(MCL_FUTURE)`` the kernel
-populates and locks all of it when the thread starts: 2.5 ms against 0.4 ms for 256
-KiB (measured, docs/logging.md). The thread needs little: pickle, orjson and the mcap
+populates and locks all of it when the thread starts, milliseconds of work under the
+process's memory lock. The thread needs little: pickle, orjson and the mcap
 writer recurse over flat tuples."""
 
 _STACK_LOCK: Final = threading.Lock()
@@ -865,8 +865,9 @@ class Recorder:
     def _spawn_writer(self, context: _FileContext) -> tuple[subprocess.Popen[bytes], Link]:
         """The writer process for a new recording, sent its set-up: the idle one of the
         previous recording when it is still alive, else a new ``python -m
-        rig.recorder_proc``. A new process imports the mcap and zstd modules for about
-        0.3 s of CPU at whatever phase of the control loop; on the 2-vCPU VM that made
+        rig.recorder_proc``. A new process starts Python and imports the mcap and zstd
+        modules, about 0.1 s of CPU at whatever phase of the control loop (``time python
+        -c 'import rig.recorder_proc'``: 0.09-0.14 s); on the 2-vCPU VM that made
         the loop's p99 2-3 ms for half a second after an operator's start (BENCHMARKS.md,
         "transients"), so a process once started serves every later recording."""
         try:

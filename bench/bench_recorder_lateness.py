@@ -101,6 +101,18 @@ class _Cycle:
         pass
 
 
+def _align(rec: Recorder, loop: Loop, loop_cpu: int, rt: bool, use_end: bool) -> None:
+    """Align ``rec`` to ``loop`` as the daemon does (the shipper SCHED_FIFO 70 on the
+    loop's CPU when ``rt``; the gap from each cycle's end when ``use_end``)."""
+    rec.align_to_loop(
+        lambda: loop.t0_ns if loop.running else 0,
+        loop.config.period_ns,
+        sched_fifo_priority=70 if rt else 0,
+        cpu_affinity=(loop_cpu,),
+        cycle_end_ns=(lambda: loop.cycle_end_ns) if use_end else None,
+    )
+
+
 def run(
     mode: str,
     seconds: float,
@@ -118,17 +130,10 @@ def run(
             mix = Mix(rec)
         loop = Loop(_Cycle(mix), lc, max_cycles=int(seconds * 1000))
         if rec is not None:
-            rt = mode == "process-rt"
-            rec.align_to_loop(
-                lambda: loop.t0_ns if loop.running else 0,
-                lc.period_ns,
-                sched_fifo_priority=70 if rt else 0,
-                cpu_affinity=(loop_cpu,),
-                cycle_end_ns=(lambda: loop.cycle_end_ns) if use_end else None,
-            )
+            _align(rec, loop, loop_cpu, mode == "process-rt", use_end)
             rec.start(Path(d) / "bench.mcap")
         r = loop.run()
-        dropped = rec.stop().dropped if rec is not None else 0
+        dropped = rec.close().dropped if rec is not None else 0
     s = r.summary
     assert s is not None
     denied = [str(x) for x in r.rt_results if not x.ok]
@@ -140,17 +145,17 @@ def run(
     return line, s.lateness_p99_s
 
 
-class _Segmented:
+class _Segmented(_Cycle):
     """The interleaved run's cycle: each deadline's lateness [ns] (-1: the deadline was
-    skipped), the mix pushed only while ``on`` (set by the toggling thread)."""
+    skipped); the mix is pushed while the toggling thread has set ``mix`` to
+    ``recording_mix`` (None: not recording)."""
 
     def __init__(self, mix: Mix, deadlines: int) -> None:
-        self.mix = mix
-        self.on = False
+        super().__init__(None)
+        self.recording_mix = mix
         self.loop: Loop | None = None
         self.t0_ns = 0
         self.late = np.full(deadlines, -1, dtype=np.int64)
-        self.k = 0
 
     def read(self, t: float, dt: float) -> None:
         now = time.monotonic_ns()
@@ -159,17 +164,7 @@ class _Segmented:
         i = round(t * 1000.0)  # deadline index (1 kHz)
         if i < len(self.late):
             self.late[i] = now - self.t0_ns - i * 1_000_000
-        x = 0
-        for j in range(300):  # about 20 us of work, as in _Cycle
-            x += j
-
-    def update(self, t: float, dt: float) -> None:
-        if self.on:
-            self.mix.cycle(self.k, time.monotonic_ns())
-        self.k += 1
-
-    def write(self, t: float, dt: float) -> None:
-        pass
+        super().read(t, dt)
 
 
 def _toggle(
@@ -181,10 +176,12 @@ def _toggle(
     control: bool,
     loop_cpu: int,
     statuses: list[RecorderStatus],
+    done: threading.Event,
 ) -> None:
     """Start the recorder at the start of every odd segment, stop it at its end (never
     with ``control``), each recording's final status into ``statuses``. Runs off the
-    loop's CPU; sleeps between the segment boundaries."""
+    loop's CPU; sleeps between the segment boundaries; ``done`` is set when the loop
+    has returned (also when it never ran)."""
     others = ALL_CPUS - {loop_cpu}
     if others:
         os.sched_setaffinity(0, others)
@@ -192,7 +189,8 @@ def _toggle(
     # loop's SCHED_FIFO thread, and this one must not be
     os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
     while not loop.running:
-        time.sleep(0.001)
+        if done.wait(0.001):
+            return
     t0 = loop.t0_ns
     j = 0
     while loop.running:
@@ -203,15 +201,16 @@ def _toggle(
             left = t0 + j * segment_ns - time.monotonic_ns()
         if not loop.running:
             break
+        if control:
+            continue
         if j % 2 == 1:
-            if not control:
-                rec.start(directory / f"segment-{j:04d}.mcap")
-                cyc.on = True
-        elif not control:
-            cyc.on = False
+            rec.start(directory / f"segment-{j:04d}.mcap")
+            cyc.mix = cyc.recording_mix
+        else:
+            cyc.mix = None
             statuses.append(rec.stop())
-    if cyc.on:
-        cyc.on = False
+    if cyc.mix is not None:
+        cyc.mix = None
         statuses.append(rec.stop())
 
 
@@ -354,19 +353,14 @@ def interleaved(
     cyc = _Segmented(Mix(rec), deadlines)
     loop = Loop(cyc, lc, max_cycles=deadlines)
     cyc.loop = loop
-    rec.align_to_loop(
-        lambda: loop.t0_ns if loop.running else 0,
-        lc.period_ns,
-        sched_fifo_priority=70,
-        cpu_affinity=(loop_cpu,),
-        cycle_end_ns=lambda: loop.cycle_end_ns,
-    )
+    _align(rec, loop, loop_cpu, True, True)
     statuses: list[RecorderStatus] = []
     errors: list[BaseException] = []
+    done = threading.Event()
 
     def toggle() -> None:
         try:
-            _toggle(loop, rec, cyc, segment * 1_000_000, Path(d), control, loop_cpu, statuses)
+            _toggle(loop, rec, cyc, segment * 1_000_000, Path(d), control, loop_cpu, statuses, done)
         except BaseException as exc:  # reported below; the loop is stopped
             errors.append(exc)
             loop.request_stop()
@@ -374,8 +368,12 @@ def interleaved(
     with tempfile.TemporaryDirectory() as d:
         toggler = threading.Thread(target=toggle, name="bench-toggle")
         toggler.start()
-        r = loop.run()
-        toggler.join()
+        try:
+            r = loop.run()
+        finally:
+            done.set()
+            toggler.join()
+            rec.close()
     if errors:
         raise RuntimeError(f"the recorder toggling failed: {errors[0]!r}") from errors[0]
     failed = [s.error for s in statuses if s.state == "failed"]

@@ -892,9 +892,7 @@ class Recorder:
         try:
             link.send_bytes(setup)
         except OSError as exc:
-            link.close()
-            proc.kill()
-            proc.wait()
+            _end_writer(proc, link, 0.0)
             self._state = "failed"
             self._error = f"the writer process did not take its set-up: {exc}"
             raise InitializationError(self._error) from exc

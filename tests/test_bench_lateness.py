@@ -6,25 +6,16 @@ bracketing a known growth (and zero when there is none)."""
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
 from types import ModuleType
 
 import numpy as np
 import pytest
-
-ROOT = Path(__file__).parents[1]
+from benchmod import load_bench
 
 
 @pytest.fixture(scope="module")
 def bench() -> ModuleType:
-    spec = importlib.util.spec_from_file_location(
-        "bench_recorder_lateness", ROOT / "bench" / "bench_recorder_lateness.py"
-    )
-    assert spec is not None and spec.loader is not None
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_bench("bench_recorder_lateness")
 
 
 SEGMENT = 100

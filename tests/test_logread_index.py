@@ -7,7 +7,6 @@ file cut between a chunk and its indexes reads that chunk in full."""
 from __future__ import annotations
 
 import dataclasses
-import importlib.util
 import struct
 from collections.abc import Callable
 from pathlib import Path
@@ -16,6 +15,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from benchmod import load_bench
 from mcap.writer import CompressionType, IndexType, Writer
 from test_logread_fast import SMALL_COLUMNS, T0, _assert_same
 
@@ -35,13 +35,7 @@ def index_small_chunks(monkeypatch: pytest.MonkeyPatch) -> None:
 
 
 def _bench() -> ModuleType:
-    spec = importlib.util.spec_from_file_location(
-        "bench_replay", ROOT / "bench" / "bench_replay.py"
-    )
-    assert spec is not None and spec.loader is not None
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_bench("bench_replay")
 
 
 def _records(data: bytes) -> list[tuple[int, int, int]]:

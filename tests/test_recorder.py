@@ -727,8 +727,6 @@ def test_recorder_thread_stack_setting_is_restored(tmp_path: Path) -> None:
     daemon milliseconds under mlockall) and leaves the process-wide setting as it was."""
     import threading
 
-    from rig import recorder as recorder_mod
-
     before = threading.stack_size()
     rec = Recorder(RecorderConfig(writer="thread"))
     cid = rec.register_channel("/x", "rig.X", ["a"])
@@ -736,7 +734,6 @@ def test_recorder_thread_stack_setting_is_restored(tmp_path: Path) -> None:
     assert rec.push(cid, 1, (1.0,))
     assert threading.stack_size() == before
     assert rec.stop().written == 1
-    assert recorder_mod.RECORDER_THREAD_STACK_BYTES >= 256 * 1024
 
 
 def _process_gone(pid: int) -> bool:

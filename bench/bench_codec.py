@@ -18,9 +18,9 @@ from typing import Any
 
 import cantools
 
-from drivers.codec import Codec, FrameCodec
-from drivers.dbc import DEFAULT_DBC
-from drivers.e2e import E2EReceiver, E2ESender, E2EStatus
+from roller_rig.drivers.codec import Codec, FrameCodec
+from roller_rig.drivers.dbc import DEFAULT_DBC
+from roller_rig.drivers.e2e import E2EReceiver, E2ESender, E2EStatus
 
 
 def _median_us(call: Callable[[], object], batches: int, per_batch: int) -> float:

@@ -14,8 +14,8 @@ import statistics
 import sys
 import time
 
-from control.cascade import RESET_STATE, load_controller_params, step
-from rig.signals import LaserMeasurement, LateralReference
+from roller_rig.control.cascade import RESET_STATE, load_controller_params, step
+from roller_rig.rig.signals import LaserMeasurement, LateralReference
 
 
 def main(argv: list[str] | None = None) -> int:

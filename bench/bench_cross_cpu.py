@@ -35,8 +35,8 @@ sys.path.insert(0, str(Path(__file__).parent))
 
 from bench_recorder_lateness import _Cycle, _loop_config
 
-from rig.loop import Loop
-from rig.recorder import wait_for_gap
+from roller_rig.rig.recording.recorder import wait_for_gap
+from roller_rig.rig.runtime.loop import Loop
 
 PERIOD_NS = 1_000_000
 GAP_NS = 300_000

@@ -41,15 +41,15 @@ from typing import Any
 import can
 import numpy as np
 
-from control.cascade import RESET_STATE, step
-from drivers.can_plant import PlantCanInterface, PlantOutputs
-from drivers.codec import Codec
-from drivers.e2e import E2EReceiver, E2ESender, E2EStatus
-from drivers.registry import BusConfig
-from rig.daemon import Daemon, load_rig_config
-from rig.loop import Loop
-from rig.safety import Request, State
-from rig.signals import LaserMeasurement, LateralReference
+from roller_rig.control.cascade import RESET_STATE, step
+from roller_rig.drivers.can_plant import PlantCanInterface, PlantOutputs
+from roller_rig.drivers.codec import Codec
+from roller_rig.drivers.e2e import E2EReceiver, E2ESender, E2EStatus
+from roller_rig.drivers.registry import BusConfig
+from roller_rig.rig.daemon.daemon import Daemon, load_rig_config
+from roller_rig.rig.daemon.safety import Request, State
+from roller_rig.rig.runtime.loop import Loop
+from roller_rig.rig.signals import LaserMeasurement, LateralReference
 
 
 def _pct(xs: Any, q: float) -> float:

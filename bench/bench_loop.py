@@ -23,8 +23,8 @@ import time
 from dataclasses import replace
 from typing import Any
 
-from rig.loop import Loop
-from rig.rt import LoopConfig, load_loop_config
+from roller_rig.rig.runtime.loop import Loop
+from roller_rig.rig.runtime.rt import LoopConfig, load_loop_config
 
 
 def _work(n: int) -> float:

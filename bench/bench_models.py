@@ -17,11 +17,11 @@ import sys
 import time
 import timeit
 
-from control.cascade import load_controller_params
-from plant.closedloop import simulate_step
-from plant.eig import sweep
-from plant.nonlinear import make_rhs
-from plant.params import load_plant_params
+from roller_rig.control.cascade import load_controller_params
+from roller_rig.control.closedloop import simulate_step
+from roller_rig.plant.eig import sweep
+from roller_rig.plant.nonlinear import make_rhs
+from roller_rig.plant.params import load_plant_params
 
 
 def main() -> int:

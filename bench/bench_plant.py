@@ -35,11 +35,11 @@ from typing import Any
 
 import numpy as np
 
-from drivers.can_rig import RigCanInterface
-from drivers.registry import BusConfig
-from rig.config import from_table
-from rig.plant_sim import PlantSimulator, load_setup
-from rig.signals import TorqueCommand
+from roller_rig.drivers.can_rig import RigCanInterface
+from roller_rig.drivers.registry import BusConfig
+from roller_rig.rig.config import from_table
+from roller_rig.rig.signals import TorqueCommand
+from roller_rig.rig.sim.simulator import PlantSimulator, load_setup
 
 
 def _free_port() -> int:
@@ -112,8 +112,8 @@ def _controller_child(table: dict[str, Any], seconds: float, ready: Any, stop: A
     """Child process: the controller side at 1 kHz until ``stop`` or ``seconds``."""
     import threading
 
-    from rig.loop import Loop
-    from rig.rt import LoopConfig
+    from roller_rig.rig.runtime.loop import Loop
+    from roller_rig.rig.runtime.rt import LoopConfig
 
     ctrl = RigCanInterface(from_table(BusConfig, table, "bench child [bus]"))
     ctrl.configure()
@@ -219,7 +219,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.bus == "zenoh":
             time.sleep(1.0)  # let the zenoh link come up before the clock starts
-        from rig.loop import Loop
+        from roller_rig.rig.runtime.loop import Loop
 
         sim._t_end = args.duration
         loop = Loop(cycle, setup.loop, stats=sim.stats)

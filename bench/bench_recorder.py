@@ -26,7 +26,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from rig.recorder import Field, Recorder, RecorderConfig
+from roller_rig.rig.recording.recorder import Field, Recorder, RecorderConfig
 
 
 class Mix:

@@ -61,11 +61,11 @@ sys.path.insert(0, str(Path(__file__).parent))
 
 from bench_recorder import Mix
 
-from rig.config import from_table
-from rig.errors import ConfigError
-from rig.loop import Loop
-from rig.recorder import Recorder, RecorderConfig, RecorderStatus
-from rig.rt import LoopConfig
+from roller_rig.rig.config import from_table
+from roller_rig.rig.errors import ConfigError
+from roller_rig.rig.recording.recorder import Recorder, RecorderConfig, RecorderStatus
+from roller_rig.rig.runtime.loop import Loop
+from roller_rig.rig.runtime.rt import LoopConfig
 
 ALL_CPUS = frozenset(os.sched_getaffinity(0))
 """Taken at import, before a run: the loop pins the main thread to its CPU."""

@@ -44,9 +44,9 @@ import tempfile
 import time
 from pathlib import Path
 
-from rig import logread
-from rig import replay as replay_mod
-from rig.replay import load_replay_log, replay
+from roller_rig.rig.recording import reader as logread
+from roller_rig.rig.tools import replay as replay_mod
+from roller_rig.rig.tools.replay import load_replay_log, replay
 
 REFERENCE = Path(__file__).parents[1] / "tests" / "data" / "replay" / "reference.mcap"
 
@@ -69,7 +69,7 @@ def rerecord(
     ``out``."""
     from mcap.reader import make_reader
 
-    from rig.recorder import (
+    from roller_rig.rig.recording.recorder import (
         CAN_FRAME_SCHEMA,
         RECORDER_STATUS_TOPIC,
         Field,

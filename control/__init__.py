@@ -5,7 +5,7 @@ control.design the gain design and verification on the linear model (numpy/scipy
 never imported by the control loop).
 """
 
-from control.cascade import (
+from roller_rig.control.cascade import (
     RESET_BRIDGE,
     RESET_STATE,
     BridgeOutput,

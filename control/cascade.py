@@ -57,8 +57,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from rig.config import CONFIG_DIR, bounded, from_table, load_toml
-from rig.signals import LaserMeasurement, LateralReference, TorqueCommand
+from roller_rig.rig.config import CONFIG_DIR, bounded, from_table, load_toml
+from roller_rig.rig.signals import LaserMeasurement, LateralReference, TorqueCommand
 
 DEFAULT_CONFIG = CONFIG_DIR / "control.toml"
 """The controller's default configuration file (table ``[controller]``)."""
@@ -143,7 +143,7 @@ def load_controller_params(path: str | Path | None = None) -> ControllerParams:
 
 def params_from_document(doc: dict[str, object], where: str) -> ControllerParams:
     """Build :class:`ControllerParams` from an already loaded (and overridden) document."""
-    from rig.errors import ConfigError
+    from roller_rig.rig.errors import ConfigError
 
     unknown = sorted(set(doc) - {"controller"})
     if unknown:

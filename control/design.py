@@ -43,13 +43,13 @@ import numpy as np
 import numpy.typing as npt
 from scipy.linalg import expm
 
-from control.cascade import (
+from roller_rig.control.cascade import (
     RESET_STATE,
     CascadeState,
     ControllerParams,
     step,
 )
-from rig.signals import LaserMeasurement, LateralReference
+from roller_rig.rig.signals import LaserMeasurement, LateralReference
 
 FloatArray = npt.NDArray[np.float64]
 ComplexArray = npt.NDArray[np.complex128]
@@ -71,8 +71,8 @@ def linear_plant(plant_config: str | None = None) -> StateSpaceFn:
 
     ``plant_config`` is a plant TOML file (default: the project's config/plant.toml).
     """
-    from plant.linear import state_space
-    from plant.params import load_plant_params
+    from roller_rig.plant.linear import state_space
+    from roller_rig.plant.params import load_plant_params
 
     pp = load_plant_params(plant_config)
 

@@ -29,8 +29,8 @@ from __future__ import annotations
 from collections.abc import Iterable
 from dataclasses import dataclass
 
-from drivers.codec import FrameCodec
-from rig.errors import ConfigError
+from roller_rig.drivers.codec import FrameCodec
+from roller_rig.rig.errors import ConfigError
 
 FD_LENGTHS = (0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64)
 

@@ -14,10 +14,10 @@ from typing import Any
 
 import can
 
-from drivers.codec import Codec, FrameCodec
-from drivers.e2e import E2EReceiver, E2ESender, E2EStatus
-from drivers.registry import BusConfig, open_bus
-from rig.errors import InitializationError
+from roller_rig.drivers.codec import Codec, FrameCodec
+from roller_rig.drivers.e2e import E2EReceiver, E2ESender, E2EStatus
+from roller_rig.drivers.registry import BusConfig, open_bus
+from roller_rig.rig.errors import InitializationError
 
 # linux/can/error.h: error class bits in the can_id of an error frame
 CAN_ERR_TX_TIMEOUT = 0x00000001

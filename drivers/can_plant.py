@@ -27,15 +27,15 @@ from typing import cast
 
 import can
 
-from drivers.can_link import BusFactory, CanLink
-from drivers.can_rig import RX_FRAMES as RIG_RX_FRAMES
-from drivers.can_rig import TX_FRAMES as RIG_TX_FRAMES
-from drivers.can_rig import WHEELS, FrameTap, _TapBus
-from drivers.codec import Codec, FrameCodec, SignalRangeError
-from drivers.e2e import E2ESender
-from drivers.interface import HardwareInterface, LifecycleState, ReturnType
-from drivers.registry import BusConfig
-from rig.signals import LaserMeasurement
+from roller_rig.drivers.can_link import BusFactory, CanLink
+from roller_rig.drivers.can_rig import RX_FRAMES as RIG_RX_FRAMES
+from roller_rig.drivers.can_rig import TX_FRAMES as RIG_TX_FRAMES
+from roller_rig.drivers.can_rig import WHEELS, FrameTap, _TapBus
+from roller_rig.drivers.codec import Codec, FrameCodec, SignalRangeError
+from roller_rig.drivers.e2e import E2ESender
+from roller_rig.drivers.interface import HardwareInterface, LifecycleState, ReturnType
+from roller_rig.drivers.registry import BusConfig
+from roller_rig.rig.signals import LaserMeasurement
 
 # the mirror image of the controller side
 RX_FRAMES = RIG_TX_FRAMES

@@ -20,13 +20,13 @@ from typing import Any, cast
 
 import can
 
-from drivers.can_link import BusFactory, CanLink
-from drivers.codec import Codec, SignalRangeError
-from drivers.e2e import E2ECounts
-from drivers.interface import HardwareInterface, LifecycleState, ReturnType
-from drivers.registry import BusConfig
-from rig.safety import State
-from rig.signals import LaserMeasurement, TorqueCommand
+from roller_rig.drivers.can_link import BusFactory, CanLink
+from roller_rig.drivers.codec import Codec, SignalRangeError
+from roller_rig.drivers.e2e import E2ECounts
+from roller_rig.drivers.interface import HardwareInterface, LifecycleState, ReturnType
+from roller_rig.drivers.registry import BusConfig
+from roller_rig.rig.daemon.safety import State
+from roller_rig.rig.signals import LaserMeasurement, TorqueCommand
 
 WHEELS = ("fr", "fl", "rr", "rl")
 """Wheel index order everywhere: front right, front left, rear right, rear left."""

@@ -25,8 +25,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from drivers.dbc import e2e_data_ids, load_dbc
-from rig.errors import ConfigError, OperationError
+from roller_rig.drivers.dbc import e2e_data_ids, load_dbc
+from roller_rig.rig.errors import ConfigError, OperationError
 
 
 class SignalRangeError(OperationError):

@@ -11,8 +11,8 @@ from typing import Any
 
 import cantools
 
-from rig.config import CONFIG_DIR
-from rig.errors import ConfigError
+from roller_rig.rig.config import CONFIG_DIR
+from roller_rig.rig.errors import ConfigError
 
 DEFAULT_DBC = CONFIG_DIR / "rig.dbc"
 """The project's protocol definition."""

@@ -35,8 +35,8 @@ from dataclasses import dataclass
 from enum import IntEnum
 from typing import Any
 
-from drivers.codec import FrameCodec
-from rig.errors import ConfigError
+from roller_rig.drivers.codec import FrameCodec
+from roller_rig.rig.errors import ConfigError
 
 CRC8_POLY = 0x2F
 CRC8_INIT = 0xFF

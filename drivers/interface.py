@@ -21,7 +21,7 @@ from abc import ABC, abstractmethod
 from enum import Enum, IntEnum
 from typing import Generic, TypeVar
 
-from rig.errors import OperationError
+from roller_rig.rig.errors import OperationError
 
 CommandT = TypeVar("CommandT")
 

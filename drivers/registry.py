@@ -16,9 +16,9 @@ from typing import Any
 import can
 import can.interfaces
 
-from drivers.zenoh_session import ZenohSessionConfig
-from rig.config import CONFIG_DIR, bounded, from_table, load_toml
-from rig.errors import ConfigError, InitializationError
+from roller_rig.drivers.zenoh_session import ZenohSessionConfig
+from roller_rig.rig.config import CONFIG_DIR, bounded, from_table, load_toml
+from roller_rig.rig.errors import ConfigError, InitializationError
 
 DEFAULT_BUS_TOML = CONFIG_DIR / "bus.toml"
 

@@ -49,8 +49,8 @@ import can
 import can.typechecking
 import zenoh
 
-from drivers.zenoh_session import ZenohSessionConfig, open_session
-from rig.errors import RigError
+from roller_rig.drivers.zenoh_session import ZenohSessionConfig, open_session
+from roller_rig.rig.errors import RigError
 
 KEY_PREFIX = "rig/can"
 BATCH_PREFIX = "rig/canb"

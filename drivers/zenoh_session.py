@@ -19,8 +19,8 @@ from typing import Any
 
 import zenoh
 
-from rig.config import bounded
-from rig.errors import ConfigError, InitializationError
+from roller_rig.rig.config import bounded
+from roller_rig.rig.errors import ConfigError, InitializationError
 
 
 @dataclass(frozen=True, slots=True)

@@ -14,8 +14,8 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.optimize import linear_sum_assignment
 
-from plant.linear import state_matrices
-from plant.params import PlantParams
+from roller_rig.plant.linear import state_matrices
+from roller_rig.plant.params import PlantParams
 
 Array = NDArray[np.float64]
 CArray = NDArray[np.complex128]

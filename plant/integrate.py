@@ -27,8 +27,8 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.linalg import expm
 
-from plant.linearise import linearise
-from plant.nonlinear import Rhs
+from roller_rig.plant.linearise import linearise
+from roller_rig.plant.nonlinear import Rhs
 
 Array = NDArray[np.float64]
 

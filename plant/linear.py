@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from plant.params import PlantParams
+from roller_rig.plant.params import PlantParams
 
 N_STATES = 12
 N_INPUTS = 2

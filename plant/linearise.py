@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from plant.nonlinear import FloatVec, Rhs
+from roller_rig.plant.nonlinear import FloatVec, Rhs
 
 Array = NDArray[np.float64]
 

@@ -46,7 +46,7 @@ from collections.abc import Callable, Sequence
 import numpy as np
 from numpy.typing import NDArray
 
-from plant.params import PlantParams
+from roller_rig.plant.params import PlantParams
 
 FloatVec = Sequence[float] | NDArray[np.float64]
 """A state or input vector: a float sequence or a float64 array."""

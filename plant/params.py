@@ -16,10 +16,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from plant.hertz import hertz_ellipse
-from plant.kalker import kalker_coefficients
-from rig.config import CONFIG_DIR, bounded, from_table, load_toml
-from rig.errors import ConfigError
+from roller_rig.plant.hertz import hertz_ellipse
+from roller_rig.plant.kalker import kalker_coefficients
+from roller_rig.rig.config import CONFIG_DIR, bounded, from_table, load_toml
+from roller_rig.rig.errors import ConfigError
 
 DEFAULT_PLANT_CONFIG = CONFIG_DIR / "plant.toml"
 

@@ -11,9 +11,8 @@ import matplotlib.pyplot as plt
 import numpy as np
 from numpy.typing import NDArray
 
-from plant.closedloop import SimResult
-from plant.eig import Sweep
-from plant.frf import Frf
+from roller_rig.plant.eig import Sweep
+from roller_rig.plant.frf import Frf
 
 Array = NDArray[np.float64]
 
@@ -48,32 +47,6 @@ def plot_eigenvalues(sw: Sweep, path: str | Path, title: str = "") -> None:
     cb.set_label("v_R [m/s]")
     if title:
         fig.suptitle(title)
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-
-
-def plot_step(results: list[SimResult], path: str | Path, tau_max: float) -> None:
-    """Figures 8/9: desired and actual lateral displacement, and the torques, per model."""
-    fig, (ay, at) = plt.subplots(2, 1, figsize=(9, 7), sharex=True)
-    r0 = results[0]
-    ay.plot(r0.t, r0.y_ref * 1e3, "k--", lw=1.2, label="y_ref")
-    styles = {"linear": "-", "nonlinear": ":"}
-    for r in results:
-        ls = styles.get(r.model, "-")
-        ay.plot(r.t, r.y_f * 1e3, ls, label=f"y_f {r.model}")
-        ay.plot(r.t, r.y_r * 1e3, ls, label=f"y_r {r.model}")
-        at.plot(r.t, r.tau_f, ls, label=f"tau_f {r.model}")
-        at.plot(r.t, r.tau_r, ls, label=f"tau_r {r.model}")
-    for s in (1, -1):
-        at.axhline(s * tau_max, color="grey", lw=0.8, ls="--")
-    ay.set_ylabel("lateral displacement [mm]")
-    at.set_ylabel("control torque [N m]")
-    at.set_xlabel("t [s]")
-    ay.set_title(f"Closed-loop step at v_R = {r0.v_R:g} m/s")
-    for a in (ay, at):
-        a.grid(True, lw=0.3)
-        a.legend(fontsize=8, ncol=2)
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=120)
     plt.close(fig)

@@ -10,6 +10,7 @@ dataclass fields are read from sub-tables. Nothing here keeps global state.
 from __future__ import annotations
 
 import dataclasses
+import importlib.resources
 import math
 import tomllib
 import typing
@@ -17,14 +18,14 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any, TypeVar
 
-from rig.errors import ConfigError
+import roller_rig.config
+from roller_rig.rig.errors import ConfigError
 
 T = TypeVar("T")
 
-REPO_ROOT = Path(__file__).resolve().parent.parent
-"""The repository (or installed source tree) root: config/ lives beside rig/."""
-
-CONFIG_DIR = REPO_ROOT / "config"
+CONFIG_DIR = Path(str(importlib.resources.files(roller_rig.config)))
+"""The folder of the default configuration files and the DBC (package data of
+``roller_rig.config``, the repository's config/ folder)."""
 
 
 def bounded(

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from drivers.busload import (
+from roller_rig.drivers.busload import (
     FrameSpec,
     bus_load,
     classic_frame_bits,
@@ -12,9 +12,9 @@ from drivers.busload import (
     fd_length,
     specs_from_codec,
 )
-from drivers.codec import Codec
-from rig.cli import main
-from rig.errors import ConfigError
+from roller_rig.drivers.codec import Codec
+from roller_rig.rig.cli import main
+from roller_rig.rig.errors import ConfigError
 
 
 def test_classic_standard_frames() -> None:

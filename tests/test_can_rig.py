@@ -13,14 +13,14 @@ from typing import Any
 import can
 import pytest
 
-from drivers.can_link import CAN_ERR_BUSOFF, error_frame
-from drivers.can_plant import PlantCanInterface, PlantOutputs
-from drivers.can_rig import RX_FRAMES, CtrlState, RigCanInterface
-from drivers.codec import Codec
-from drivers.interface import LifecycleState, ReturnType
-from drivers.registry import BusConfig
-from rig.errors import OperationError
-from rig.signals import LaserMeasurement, TorqueCommand
+from roller_rig.drivers.can_link import CAN_ERR_BUSOFF, error_frame
+from roller_rig.drivers.can_plant import PlantCanInterface, PlantOutputs
+from roller_rig.drivers.can_rig import RX_FRAMES, CtrlState, RigCanInterface
+from roller_rig.drivers.codec import Codec
+from roller_rig.drivers.interface import LifecycleState, ReturnType
+from roller_rig.drivers.registry import BusConfig
+from roller_rig.rig.errors import OperationError
+from roller_rig.rig.signals import LaserMeasurement, TorqueCommand
 
 CODEC = Codec.from_file()
 DT = 1e-3

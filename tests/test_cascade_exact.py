@@ -22,7 +22,7 @@ from typing import Any
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from control.cascade import (
+from roller_rig.control.cascade import (
     RESET_BRIDGE,
     RESET_STATE,
     BridgeOutput,
@@ -34,7 +34,7 @@ from control.cascade import (
     step,
     step_bridge,
 )
-from rig.signals import LaserMeasurement, LateralReference, TorqueCommand
+from roller_rig.rig.signals import LaserMeasurement, LateralReference, TorqueCommand
 
 
 def _reference_bridge(

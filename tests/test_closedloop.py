@@ -9,12 +9,12 @@ import numpy as np
 import pytest
 from scipy import signal
 
-from control.cascade import ControllerParams, load_controller_params
-from plant.closedloop import nrms_difference, settling_time, simulate, simulate_step
-from plant.frf import chirp, estimate_frf, model_frf
-from plant.linear import state_space
-from plant.params import PlantParams, load_plant_params
-from rig.cli import main
+from roller_rig.control.cascade import ControllerParams, load_controller_params
+from roller_rig.control.closedloop import nrms_difference, settling_time, simulate, simulate_step
+from roller_rig.plant.frf import chirp, estimate_frf, model_frf
+from roller_rig.plant.linear import state_space
+from roller_rig.plant.params import PlantParams, load_plant_params
+from roller_rig.rig.cli import main
 
 
 @pytest.fixture(scope="module")

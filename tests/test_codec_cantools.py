@@ -11,9 +11,9 @@ from cantools.autosar.end_to_end import compute_profile2_crc
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from drivers.codec import Codec, SignalLayout, SignalRangeError
-from drivers.dbc import DEFAULT_DBC
-from drivers.e2e import E2ESender
+from roller_rig.drivers.codec import Codec, SignalLayout, SignalRangeError
+from roller_rig.drivers.dbc import DEFAULT_DBC
+from roller_rig.drivers.e2e import E2ESender
 
 DB = cantools.database.load_file(str(DEFAULT_DBC))
 CODEC = Codec.from_file()

@@ -5,8 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from control.cascade import BridgeState, ControllerParams, load_controller_params, step_bridge
-from control.design import (
+from roller_rig.control.cascade import (
+    BridgeState,
+    ControllerParams,
+    load_controller_params,
+    step_bridge,
+)
+from roller_rig.control.design import (
     DEFAULT_V_GRID,
     StateSpaceFn,
     broken_loop,

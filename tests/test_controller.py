@@ -11,7 +11,7 @@ import pytest
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
-from control.cascade import (
+from roller_rig.control.cascade import (
     RESET_BRIDGE,
     RESET_STATE,
     BridgeState,
@@ -22,9 +22,9 @@ from control.cascade import (
     step,
     step_bridge,
 )
-from control.design import discretise_zoh, linear_plant
-from rig.errors import ConfigError
-from rig.signals import LaserMeasurement, LateralReference
+from roller_rig.control.design import discretise_zoh, linear_plant
+from roller_rig.rig.errors import ConfigError
+from roller_rig.rig.signals import LaserMeasurement, LateralReference
 
 P = ControllerParams(Kp_y=8.0, Ki_y=30.0, Kp_psi=400.0, Kd_psi=2.0, T_f=0.002,
                      psi_ref_max=0.01, tau_max=1.5, f_s=1000.0)

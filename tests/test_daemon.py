@@ -18,12 +18,11 @@ from typing import Any
 
 import pytest
 
-from drivers.can_plant import PlantCanInterface, PlantOutputs
-from drivers.can_rig import WHEELS
-from drivers.codec import Codec
-from drivers.registry import BusConfig
-from rig import logread
-from rig.daemon import (
+from roller_rig.drivers.can_plant import PlantCanInterface, PlantOutputs
+from roller_rig.drivers.can_rig import WHEELS
+from roller_rig.drivers.codec import Codec
+from roller_rig.drivers.registry import BusConfig
+from roller_rig.rig.daemon.daemon import (
     TOPIC_BUS_HEALTH,
     TOPIC_CAN_RX,
     TOPIC_CAN_TX,
@@ -39,9 +38,10 @@ from rig.daemon import (
     RigConfig,
     load_rig_config,
 )
-from rig.errors import ConfigError
-from rig.safety import Request, State
-from rig.signals import LaserMeasurement
+from roller_rig.rig.daemon.safety import Request, State
+from roller_rig.rig.errors import ConfigError
+from roller_rig.rig.recording import reader as logread
+from roller_rig.rig.signals import LaserMeasurement
 
 CODEC = Codec.from_file()
 

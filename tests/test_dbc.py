@@ -6,9 +6,9 @@ from pathlib import Path
 
 import pytest
 
-from drivers.codec import Codec
-from drivers.dbc import DEFAULT_DBC, load_dbc
-from rig.errors import ConfigError
+from roller_rig.drivers.codec import Codec
+from roller_rig.drivers.dbc import DEFAULT_DBC, load_dbc
+from roller_rig.rig.errors import ConfigError
 
 GOOD_FRAME = """VERSION ""
 NS_ :

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import pytest
 
-from drivers.codec import Codec, FrameCodec
-from drivers.e2e import E2EReceiver, E2ESender, E2EStatus, crc8_autosar
-from rig.errors import ConfigError
+from roller_rig.drivers.codec import Codec, FrameCodec
+from roller_rig.drivers.e2e import E2EReceiver, E2ESender, E2EStatus, crc8_autosar
+from roller_rig.rig.errors import ConfigError
 
 CODEC = Codec.from_file()
 DT = 1e-3

@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from plant.integrate import Ros2, ZohLinear
-from plant.linear import state_space
-from plant.nonlinear import Rhs, make_rhs
-from plant.params import PlantParams, load_plant_params
+from roller_rig.plant.integrate import Ros2, ZohLinear
+from roller_rig.plant.linear import state_space
+from roller_rig.plant.nonlinear import Rhs, make_rhs
+from roller_rig.plant.params import PlantParams, load_plant_params
 
 H = 1e-3  # the control period
 AMP = 5.0  # N m: about the actuator limit, enough to make wheels slip transiently

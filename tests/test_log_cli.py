@@ -8,9 +8,9 @@ from pathlib import Path
 import can
 import pytest
 
-from rig.cli import main
-from rig.cli.cmd_log import candump_line
-from rig.recorder import Field, Recorder, RecorderConfig
+from roller_rig.rig.cli import main
+from roller_rig.rig.cli.cmd_log import candump_line
+from roller_rig.rig.recording.recorder import Field, Recorder, RecorderConfig
 
 T0 = 1_436_509_052_249_713_000  # the candump example's time [ns]
 

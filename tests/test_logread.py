@@ -7,9 +7,9 @@ from pathlib import Path
 
 import pytest
 
-from rig import logread
-from rig.errors import LogFormatError
-from rig.recorder import SUMMARY_METADATA, Field, Recorder, RecorderConfig
+from roller_rig.rig.errors import LogFormatError
+from roller_rig.rig.recording import reader as logread
+from roller_rig.rig.recording.recorder import SUMMARY_METADATA, Field, Recorder, RecorderConfig
 
 T0 = 1_700_000_000_000_000_000
 

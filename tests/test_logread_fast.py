@@ -14,11 +14,11 @@ import numpy as np
 import pytest
 from mcap.writer import CompressionType, Writer
 
-from rig import logread
-from rig import replay as replay_mod
-from rig.errors import LogFormatError
-from rig.recorder import Field, Recorder, RecorderConfig
-from rig.replay import COLUMNS, REQUIRED, load_replay_log
+from roller_rig.rig.errors import LogFormatError
+from roller_rig.rig.recording import reader as logread
+from roller_rig.rig.recording.recorder import Field, Recorder, RecorderConfig
+from roller_rig.rig.tools import replay as replay_mod
+from roller_rig.rig.tools.replay import COLUMNS, REQUIRED, load_replay_log
 
 REFERENCE = Path(__file__).parent / "data" / "replay" / "reference.mcap"
 T0 = 1_700_000_000_000_000_000

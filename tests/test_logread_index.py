@@ -19,9 +19,9 @@ from benchmod import load_bench
 from mcap.writer import CompressionType, IndexType, Writer
 from test_logread_fast import SMALL_COLUMNS, T0, _assert_same
 
-from rig import logread
-from rig.recorder import Field, Recorder, RecorderConfig
-from rig.replay import COLUMNS, REQUIRED, load_replay_log, replay
+from roller_rig.rig.recording import reader as logread
+from roller_rig.rig.recording.recorder import Field, Recorder, RecorderConfig
+from roller_rig.rig.tools.replay import COLUMNS, REQUIRED, load_replay_log, replay
 
 ROOT = Path(__file__).parents[1]
 REFERENCE = ROOT / "tests" / "data" / "replay" / "reference.mcap"

@@ -15,7 +15,7 @@ import orjson
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from rig import logread
+from roller_rig.rig.recording import reader as logread
 
 FIELDS = {"x": "float", "i": "float", "ok": "bool"}
 

@@ -15,8 +15,9 @@ from test_logread_fast import SMALL_COLUMNS, T0, _assert_same
 from test_logread_fast import _small as _small_recording
 from test_logread_index import _bench, _records
 
-from rig import logread, logread_split
-from rig.replay import COLUMNS, load_replay_log, replay
+from roller_rig.rig.recording import reader as logread
+from roller_rig.rig.recording import reader_split as logread_split
+from roller_rig.rig.tools.replay import COLUMNS, load_replay_log, replay
 
 ROOT = Path(__file__).parents[1]
 TOPICS = ("/a",)

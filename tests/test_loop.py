@@ -17,8 +17,8 @@ import time
 
 import pytest
 
-from rig.loop import Loop
-from rig.rt import LoopConfig
+from roller_rig.rig.runtime.loop import Loop
+from roller_rig.rig.runtime.rt import LoopConfig
 
 RATE = 500.0
 PERIOD = 1.0 / RATE

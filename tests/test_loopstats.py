@@ -7,7 +7,7 @@ import threading
 import numpy as np
 import pytest
 
-from rig.loopstats import LoopStats, check_warnings, summarise
+from roller_rig.rig.runtime.stats import LoopStats, check_warnings, summarise
 
 
 def test_summary_is_none_before_the_first_cycle() -> None:

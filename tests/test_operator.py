@@ -18,11 +18,11 @@ from typing import Any
 import pytest
 from test_daemon import FakePlant, make_config
 
-from drivers.zenoh_session import ZenohSessionConfig
-from rig import logread
-from rig.daemon import TOPIC_LOOP_STATS, TOPIC_OPERATOR, Daemon, OperatorConfig
-from rig.errors import OperationError
-from rig.operator import OperatorClient, OperatorInterface, check_reference
+from roller_rig.drivers.zenoh_session import ZenohSessionConfig
+from roller_rig.rig.daemon.daemon import TOPIC_LOOP_STATS, TOPIC_OPERATOR, Daemon, OperatorConfig
+from roller_rig.rig.daemon.operator import OperatorClient, OperatorInterface, check_reference
+from roller_rig.rig.errors import OperationError
+from roller_rig.rig.recording import reader as logread
 
 
 def free_port() -> int:

@@ -9,12 +9,12 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from plant.eig import sweep
-from plant.linear import linear_parts, state_space
-from plant.linearise import linearise
-from plant.nonlinear import contact_point, energy, make_rhs
-from plant.params import PlantParams, load_plant_params
-from rig.config import CONFIG_DIR
+from roller_rig.plant.eig import sweep
+from roller_rig.plant.linear import linear_parts, state_space
+from roller_rig.plant.linearise import linearise
+from roller_rig.plant.nonlinear import contact_point, energy, make_rhs
+from roller_rig.plant.params import PlantParams, load_plant_params
+from roller_rig.rig.config import CONFIG_DIR
 
 
 @pytest.fixture(scope="module")
@@ -210,8 +210,8 @@ def test_full_scale_ngt_sweep_runs() -> None:
 
 
 def test_hand_written_lagrange_terms_equal_the_symbolic_derivation(p: PlantParams) -> None:
-    from plant._lagrange import mass_and_bias
-    from plant.nonlinear import lagrange_terms
+    from roller_rig.plant._lagrange import mass_and_bias
+    from roller_rig.plant.nonlinear import lagrange_terms
 
     rng = np.random.default_rng(7)
     for _ in range(20):

@@ -7,11 +7,11 @@ from pathlib import Path
 
 import pytest
 
-from plant.hertz import hertz_ellipse
-from plant.kalker import kalker_coefficients
-from plant.params import DEFAULT_PLANT_CONFIG, load_plant_params
-from rig.config import CONFIG_DIR
-from rig.errors import ConfigError
+from roller_rig.plant.hertz import hertz_ellipse
+from roller_rig.plant.kalker import kalker_coefficients
+from roller_rig.plant.params import DEFAULT_PLANT_CONFIG, load_plant_params
+from roller_rig.rig.config import CONFIG_DIR
+from roller_rig.rig.errors import ConfigError
 
 
 def test_default_set_resolves_with_paper_relations() -> None:

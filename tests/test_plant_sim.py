@@ -22,18 +22,25 @@ import can
 import numpy as np
 import pytest
 
-from drivers.can_rig import ConverterState, LaserState, PlantState, RigCanInterface, RollerState
-from drivers.codec import Codec
-from drivers.e2e import E2ESender
-from drivers.registry import BusConfig
-from drivers.zenoh_session import ZenohSessionConfig, closing_session
-from plant.integrate import Ros2
-from plant.linear import STATE_NAMES
-from plant.nonlinear import make_rhs
-from rig import logread
-from rig.config import CONFIG_DIR
-from rig.errors import ConfigError
-from rig.faults import (
+from roller_rig.drivers.can_rig import (
+    ConverterState,
+    LaserState,
+    PlantState,
+    RigCanInterface,
+    RollerState,
+)
+from roller_rig.drivers.codec import Codec
+from roller_rig.drivers.e2e import E2ESender
+from roller_rig.drivers.registry import BusConfig
+from roller_rig.drivers.zenoh_session import ZenohSessionConfig, closing_session
+from roller_rig.plant.integrate import Ros2
+from roller_rig.plant.linear import STATE_NAMES
+from roller_rig.plant.nonlinear import make_rhs
+from roller_rig.rig.config import CONFIG_DIR
+from roller_rig.rig.errors import ConfigError
+from roller_rig.rig.recording import reader as logread
+from roller_rig.rig.signals import TorqueCommand
+from roller_rig.rig.sim.faults import (
     Fault,
     FaultKind,
     fault_from_json,
@@ -44,8 +51,7 @@ from rig.faults import (
     send_fault,
     status_key,
 )
-from rig.plant_sim import PlantSimSetup, PlantSimulator, load_setup
-from rig.signals import TorqueCommand
+from roller_rig.rig.sim.simulator import PlantSimSetup, PlantSimulator, load_setup
 
 CODEC = Codec.from_file()
 DT = 1e-3
@@ -913,8 +919,8 @@ def test_fault_commands_and_status_over_zenoh() -> None:
 def test_rig_plant_runs_a_scenario_and_reports(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    from rig.cli import main
-    from rig.cli.cmd_plant import RECORDING_LINE
+    from roller_rig.rig.cli import main
+    from roller_rig.rig.sim.simulator import RECORDING_LINE
 
     ch = f"cli-{uuid.uuid4().hex}"
     scenario = tmp_path / "dropout.toml"  # as config/scenarios/laser-dropout.toml, sooner
@@ -956,7 +962,7 @@ def test_rig_plant_runs_a_scenario_and_reports(
 
 
 def test_rig_plant_no_record(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    from rig.cli import main
+    from roller_rig.rig.cli import main
 
     ch = f"cli-{uuid.uuid4().hex}"
     args = [
@@ -981,7 +987,7 @@ def test_rig_plant_no_record(tmp_path: Path, capsys: pytest.CaptureFixture[str])
 
 
 def test_rig_plant_refuses_bad_input(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    from rig.cli import main
+    from roller_rig.rig.cli import main
 
     bad = tmp_path / "bad.toml"
     bad.write_text('[[fault]]\nat = 1\nfault = "drop"\nduration = 1\n')

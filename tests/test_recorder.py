@@ -18,10 +18,10 @@ from typing import Any
 import pytest
 from mcap.reader import make_reader
 
-from rig import logread
-from rig.config import CONFIG_DIR, from_table, load_toml
-from rig.errors import ConfigError, InitializationError, OperationError
-from rig.recorder import (
+from roller_rig.rig.config import CONFIG_DIR, from_table, load_toml
+from roller_rig.rig.errors import ConfigError, InitializationError, OperationError
+from roller_rig.rig.recording import reader as logread
+from roller_rig.rig.recording.recorder import (
     CAN_FRAME_SCHEMA,
     CONFIG_ATTACHMENT,
     CONFIG_METADATA,
@@ -223,7 +223,7 @@ def test_invalid_messages_are_counted_not_fatal(tmp_path: Path, writer: str) -> 
 _CHILD = textwrap.dedent(
     """
     import sys, time
-    from rig.recorder import Field, Recorder, RecorderConfig
+    from roller_rig.rig.recording.recorder import Field, Recorder, RecorderConfig
     path, mode, n, writer = sys.argv[1], sys.argv[2], int(sys.argv[3]), sys.argv[4]
     rec = Recorder(RecorderConfig(chunk_size=4096, flush_interval_s=60.0,
                                   status_interval_s=60.0, writer=writer))
@@ -562,7 +562,7 @@ def test_wait_for_gap_returns_inside_the_gap_on_the_shared_clock() -> None:
     """The writer process aligns itself with this function on the system-wide monotonic
     clock: it returns inside [after, period - before] of the loop's phase, at once when
     there is no loop yet or no gap."""
-    from rig.recorder import wait_for_gap
+    from roller_rig.rig.recording.recorder import wait_for_gap
 
     period, after, before = 1_000_000, 300_000, 300_000
     t0 = time.monotonic_ns()
@@ -604,7 +604,7 @@ def test_wait_for_gap_waits_for_the_end_of_a_long_cycle() -> None:
     """With the loop's cycle end known, the gap starts when the cycle has ended, not a
     fixed time after its deadline: a cycle still running 0.5 ms after its deadline
     keeps the waiter out although the fixed gap (0.3 ms) would have let it in."""
-    from rig.recorder import wait_for_gap
+    from roller_rig.rig.recording.recorder import wait_for_gap
 
     period = 2_000_000
     t0 = time.monotonic_ns() - period  # deadline 1 is now
@@ -651,7 +651,7 @@ def test_record_encoding_reads_back_as_json_would_write_it() -> None:
     message json writes does, and what orjson refuses is written by json."""
     import numpy as np
 
-    from rig.recorder import _ENCODER, _record_encoder, _sanitize
+    from roller_rig.rig.recording.recorder import _ENCODER, _record_encoder, _sanitize
 
     enc = _record_encoder(("a", "b"))
     cases: list[tuple[Any, Any]] = [
@@ -690,7 +690,7 @@ def test_the_fast_chunk_builder_writes_the_librarys_bytes(index: str) -> None:
 
     from mcap.writer import CompressionType, IndexType, Writer
 
-    from rig.recorder import _FastChunkBuilder, _use_fast_chunks
+    from roller_rig.rig.recording.recorder import _FastChunkBuilder, _use_fast_chunks
 
     def write(fast: bool) -> bytes:
         out = io.BytesIO()

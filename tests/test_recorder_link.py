@@ -8,7 +8,7 @@ import struct
 
 import pytest
 
-from rig.recorder_link import MAX_MESSAGE, Link
+from roller_rig.rig.recording.link import MAX_MESSAGE, Link
 
 
 def _pair() -> tuple[Link, Link]:

@@ -15,11 +15,11 @@ import can
 import numpy as np
 import pytest
 
-from rig import logread
-from rig.cli import main
-from rig.errors import LogFormatError
-from rig.recorder import Field, Recorder, RecorderConfig
-from rig.replay import (
+from roller_rig.rig.cli import main
+from roller_rig.rig.errors import LogFormatError
+from roller_rig.rig.recording import reader as logread
+from roller_rig.rig.recording.recorder import Field, Recorder, RecorderConfig
+from roller_rig.rig.tools.replay import (
     ReplayLog,
     load_replay_log,
     play_frames,
@@ -105,7 +105,7 @@ def test_other_tuning_differs_and_plots(tmp_path: Path, log: ReplayLog,
 
 def test_changed_controller_exits_1(tmp_path: Path, log: ReplayLog,
                                     monkeypatch: pytest.MonkeyPatch) -> None:
-    import rig.replay as mod
+    import roller_rig.rig.tools.replay as mod
 
     orig = mod.replay
     monkeypatch.setattr(mod, "replay", lambda lg, p=None: orig(

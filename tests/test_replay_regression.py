@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from rig.replay import load_replay_log, replay
+from roller_rig.rig.tools.replay import load_replay_log, replay
 
 DATA = Path(__file__).parent / "data" / "replay"
 REFERENCE_LOG = DATA / "reference.mcap"

@@ -10,9 +10,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from control.cascade import RESET_STATE, CascadeState, ControllerParams, step
-from rig.replay import ReplayLog, _run, load_replay_log, reconstruct_state, replay
-from rig.signals import LaserMeasurement, LateralReference
+from roller_rig.control.cascade import RESET_STATE, CascadeState, ControllerParams, step
+from roller_rig.rig.signals import LaserMeasurement, LateralReference
+from roller_rig.rig.tools.replay import ReplayLog, _run, load_replay_log, reconstruct_state, replay
 
 REFERENCE = Path(__file__).parent / "data" / "replay" / "reference.mcap"
 

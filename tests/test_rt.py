@@ -18,10 +18,10 @@ from pathlib import Path
 
 import pytest
 
-from rig import rt
-from rig.config import CONFIG_DIR, load_toml
-from rig.errors import ConfigError
-from rig.rt import (
+from roller_rig.rig.config import CONFIG_DIR, load_toml
+from roller_rig.rig.errors import ConfigError
+from roller_rig.rig.runtime import rt
+from roller_rig.rig.runtime.rt import (
     LoopConfig,
     apply_realtime,
     gc_paused,
@@ -256,7 +256,7 @@ def test_transport_threads_are_raised_beneath_an_rt_loop() -> None:
     import ctypes
     import threading
 
-    from rig.rt import LoopConfig, ThreadRaiser
+    from roller_rig.rig.runtime.rt import LoopConfig, ThreadRaiser
 
     libc = ctypes.CDLL(None, use_errno=True)
     named = threading.Event()

@@ -10,9 +10,8 @@ from typing import Any
 
 import pytest
 
-from rig.config import CONFIG_DIR, load_toml
-from rig.errors import ConfigError
-from rig.safety import (
+from roller_rig.rig.config import CONFIG_DIR, load_toml
+from roller_rig.rig.daemon.safety import (
     RecentCount,
     Request,
     SafetyConfig,
@@ -24,6 +23,7 @@ from rig.safety import (
     load_safety_config,
     safety_config_from_doc,
 )
+from roller_rig.rig.errors import ConfigError
 
 PERIOD = 1e-3
 TAU_MAX = 2.0  # [N m] actuator limit handed to the ramps

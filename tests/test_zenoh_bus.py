@@ -12,10 +12,10 @@ from typing import Any
 import can
 import pytest
 
-from drivers.can_plant import PlantCanInterface
-from drivers.can_rig import RigCanInterface
-from drivers.registry import BusConfig, load_bus_config, open_bus
-from drivers.zenoh_can import (
+from roller_rig.drivers.can_plant import PlantCanInterface
+from roller_rig.drivers.can_rig import RigCanInterface
+from roller_rig.drivers.registry import BusConfig, load_bus_config, open_bus
+from roller_rig.drivers.zenoh_can import (
     BATCH_HEADER,
     BATCH_ITEM,
     HEADER,
@@ -25,10 +25,10 @@ from drivers.zenoh_can import (
     unpack_batch,
     unpack_frame,
 )
-from drivers.zenoh_session import ZenohSessionConfig
-from rig.config import from_table
-from rig.errors import ConfigError
-from rig.signals import TorqueCommand
+from roller_rig.drivers.zenoh_session import ZenohSessionConfig
+from roller_rig.rig.config import from_table
+from roller_rig.rig.errors import ConfigError
+from roller_rig.rig.signals import TorqueCommand
 
 
 def _free_port() -> int:
@@ -312,7 +312,7 @@ def test_default_bus_config_and_registry() -> None:
 def test_session_config_sets_the_transmit_queue_and_the_drop_wait() -> None:
     import json
 
-    from drivers.zenoh_session import make_config
+    from roller_rig.drivers.zenoh_session import make_config
 
     q = json.loads(
         make_config(ZenohSessionConfig(tx_queue_size=8, drop_wait_s=1e-4)).get_json(

@@ -23,16 +23,16 @@ from typing import Any
 
 import pytest
 
-from control.cascade import RESET_STATE, CascadeState, load_controller_params, step
-from drivers.can_rig import PlantState, RigCanInterface
-from drivers.registry import BusConfig
-from drivers.zenoh_session import ZenohSessionConfig, closing_session
-from rig.config import from_table
-from rig.errors import ConfigError
-from rig.faults import Fault, FaultKind, send_fault
-from rig.loop import Loop
-from rig.rt import LoopConfig
-from rig.signals import LateralReference, TorqueCommand
+from roller_rig.control.cascade import RESET_STATE, CascadeState, load_controller_params, step
+from roller_rig.drivers.can_rig import PlantState, RigCanInterface
+from roller_rig.drivers.registry import BusConfig
+from roller_rig.drivers.zenoh_session import ZenohSessionConfig, closing_session
+from roller_rig.rig.config import from_table
+from roller_rig.rig.errors import ConfigError
+from roller_rig.rig.runtime.loop import Loop
+from roller_rig.rig.runtime.rt import LoopConfig
+from roller_rig.rig.signals import LateralReference, TorqueCommand
+from roller_rig.rig.sim.faults import Fault, FaultKind, send_fault
 
 STEP = 0.002
 """The reference step [m] (the paper's Figures 8 and 9)."""

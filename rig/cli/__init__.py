@@ -19,7 +19,7 @@ import sys
 from collections.abc import Sequence
 from types import ModuleType
 
-from rig.errors import RigError
+from roller_rig.rig.errors import RigError
 
 # One BLAS thread, set before any subcommand imports numpy: the models' matrices are
 # 12 x 12, and OpenBLAS's worker threads (one per CPU) only compete with the real-time

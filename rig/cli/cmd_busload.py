@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import argparse
 
-from drivers.busload import bus_load, specs_from_codec
-from drivers.codec import Codec
+from roller_rig.drivers.busload import bus_load, specs_from_codec
+from roller_rig.drivers.codec import Codec
 
 NAME = "busload"
 HELP = "worst-case CAN bus load from the DBC's cycle times and the bit rates"

@@ -82,9 +82,9 @@ def _print_status(doc: dict[str, Any]) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from rig.daemon import load_operator_config
-    from rig.errors import ConfigError
-    from rig.operator import OperatorClient
+    from roller_rig.rig.daemon.daemon import load_operator_config
+    from roller_rig.rig.daemon.operator import OperatorClient
+    from roller_rig.rig.errors import ConfigError
 
     if not args.wait > 0:
         raise ConfigError(f"--wait must be > 0 s, got {args.wait}")

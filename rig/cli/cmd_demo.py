@@ -22,8 +22,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from rig.demo import DemoScenario, run_demo
-    from rig.errors import RigError
+    from roller_rig.rig.errors import RigError
+    from roller_rig.rig.tools.demo import DemoScenario, run_demo
 
     if not args.v_roller > 0:
         raise RigError(f"--v-roller must be > 0 m/s, got {args.v_roller}")

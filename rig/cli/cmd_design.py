@@ -30,9 +30,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from control.cascade import load_controller_params
-    from control.design import design_report, linear_plant
-    from rig.errors import ConfigError
+    from roller_rig.control.cascade import load_controller_params
+    from roller_rig.control.design import design_report, linear_plant
+    from roller_rig.rig.errors import ConfigError
 
     if not (0.0 < args.vmin <= args.vmax) or args.step <= 0.0:
         raise ConfigError("need 0 < --vmin <= --vmax and --step > 0")
@@ -79,7 +79,7 @@ def _plot(rep: object, path: Path) -> None:
     import matplotlib.pyplot as plt
     import numpy as np
 
-    from control.design import DesignReport
+    from roller_rig.control.design import DesignReport
 
     assert isinstance(rep, DesignReport)
     sw = rep.sweep

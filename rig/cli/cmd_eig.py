@@ -6,8 +6,8 @@ import argparse
 import json
 from pathlib import Path
 
-from plant.eig import sweep
-from plant.params import load_plant_params
+from roller_rig.plant.eig import sweep
+from roller_rig.plant.params import load_plant_params
 
 NAME = "eig"
 HELP = "eigenvalue sweep of the linear model over the roller speed v_R (Figures 5 and 6)"
@@ -23,7 +23,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from rig.errors import RigError
+    from roller_rig.rig.errors import RigError
 
     params = load_plant_params(args.config)
     try:
@@ -57,7 +57,7 @@ def run(args: argparse.Namespace) -> int:
         Path(args.json).write_text(json.dumps(data))
         print(f"wrote {args.json}")
     if args.plot:
-        from plant.plots import plot_eigenvalues
+        from roller_rig.plant.plots import plot_eigenvalues
 
         plot_eigenvalues(sw, args.plot, title=params.name)
         print(f"wrote {args.plot}")

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from rig.errors import RigError
+from roller_rig.rig.errors import RigError
 
 NAME = "frf"
 HELP = "frequency response tau_f -> y_f estimated from a chirp in closed loop (Figure 7)"
@@ -38,11 +38,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     if args.log is not None:
         return _from_log(args)
-    from control.cascade import load_controller_params
-    from plant.closedloop import simulate
-    from plant.frf import Frf, chirp, estimate_frf, model_frf
-    from plant.linear import state_space
-    from plant.params import load_plant_params
+    from roller_rig.control.cascade import load_controller_params
+    from roller_rig.control.closedloop import simulate
+    from roller_rig.plant.frf import Frf, chirp, estimate_frf, model_frf
+    from roller_rig.plant.linear import state_space
+    from roller_rig.plant.params import load_plant_params
 
     if not args.v_roller > 0.0:
         raise RigError(f"--v-roller must be > 0 m/s, got {args.v_roller}")
@@ -83,7 +83,7 @@ def run(args: argparse.Namespace) -> int:
         Path(args.json).write_text(json.dumps(data))
         print(f"wrote {args.json}")
     if args.plot:
-        from plant.plots import plot_frf
+        from roller_rig.plant.plots import plot_frf
 
         plot_frf(estimates, args.plot, f"tau_f -> y_f at v_R = {args.v_roller:g} m/s "
                  "(chirp in closed loop)", reference=ref)
@@ -97,10 +97,10 @@ DEFAULT_EXCITATION = ("/cmd/excitation", "tau_f")
 
 def _from_log(args: argparse.Namespace) -> int:
     """``rig frf --log``: tau_f -> y_f from a recording (docs/logging.md, Replay)."""
-    from plant.frf import Frf, estimate_frf
-    from rig import logread
-    from rig.errors import LogFormatError
-    from rig.replay import params_from_log_config
+    from roller_rig.plant.frf import Frf, estimate_frf
+    from roller_rig.rig.errors import LogFormatError
+    from roller_rig.rig.recording import reader as logread
+    from roller_rig.rig.tools.replay import params_from_log_config
 
     path = args.log
     torque = logread.load_topic(path, "/cmd/torque")
@@ -167,7 +167,7 @@ def _from_log(args: argparse.Namespace) -> int:
         Path(args.json).write_text(json.dumps(data))
         print(f"wrote {args.json}")
     if args.plot:
-        from plant.plots import plot_frf
+        from roller_rig.plant.plots import plot_frf
 
         plot_frf({"log": e}, args.plot, f"tau_f -> y_f from {Path(path).name} ({method})")
         print(f"wrote {args.plot}")

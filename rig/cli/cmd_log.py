@@ -12,7 +12,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import IO, Any
 
-from rig.errors import LogFormatError
+from roller_rig.rig.errors import LogFormatError
 
 NAME = "log"
 HELP = "inspect and export MCAP recordings (info, export)"
@@ -57,7 +57,7 @@ def _fmt_time(t_ns: int) -> str:
 
 
 def _info(path: Path) -> int:
-    from rig.logread import read_info
+    from roller_rig.rig.recording.reader import read_info
 
     info = read_info(path)
     print(f"file:      {info.path}")
@@ -128,7 +128,7 @@ def _cell(value: Any) -> Any:
 
 
 def _export(args: argparse.Namespace) -> int:
-    from rig.logread import iter_frames, iter_messages, read_info
+    from roller_rig.rig.recording.reader import iter_frames, iter_messages, read_info
 
     if args.format == "csv":
         if not args.topic:

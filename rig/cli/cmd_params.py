@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from plant.params import load_plant_params
+from roller_rig.plant.params import load_plant_params
 
 NAME = "params"
 HELP = "print the resolved plant parameters (M, m, B, C, k, d, f, r0, rR, e, g, mu, G, c11, ...)"

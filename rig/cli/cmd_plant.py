@@ -14,7 +14,6 @@ from typing import Any
 NAME = "plant"
 HELP = "run the nonlinear plant model in real time on the rig's CAN protocol (simulated rig)"
 
-RECORDING_LINE = "plant: recording to "
 """Start of the line that names the recording file (rig/demo.py looks for it)."""
 
 
@@ -68,7 +67,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _report(sim: Any, last: dict[str, int], quiet: bool) -> None:
     """Print new fault events, refused commands, lost real time and loop warnings."""
-    from rig.loopstats import check_warnings
+    from roller_rig.rig.runtime.stats import check_warnings
 
     events = list(sim.events)
     n_ev = sim.n_events
@@ -104,14 +103,14 @@ def _report(sim: Any, last: dict[str, int], quiet: bool) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from rig.faults import fault_key, load_scenario
-    from rig.plant_sim import PlantSimulator, load_setup
-    from rig.rt import ThreadRaiser, set_helper_rt
+    from roller_rig.rig.runtime.rt import ThreadRaiser, set_helper_rt
+    from roller_rig.rig.sim.faults import fault_key, load_scenario
+    from roller_rig.rig.sim.simulator import RECORDING_LINE, PlantSimulator, load_setup
 
     overrides = [*args.set, *(["recorder.enabled=false"] if args.no_record else [])]
     setup = load_setup(args.config, overrides, args.bus)
     if args.duration is not None and not args.duration > 0.0:
-        from rig.errors import ConfigError
+        from roller_rig.rig.errors import ConfigError
 
         raise ConfigError(f"--duration must be > 0 s, got {args.duration}")
     scenario = load_scenario(args.faults) if args.faults is not None else ()

@@ -61,7 +61,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _controller(args: argparse.Namespace) -> int:
-    from rig.replay import load_params_file, load_replay_log, plot_torques, replay
+    from roller_rig.rig.tools.replay import load_params_file, load_replay_log, plot_torques, replay
 
     log = load_replay_log(args.log)
     own = replay(log)
@@ -95,10 +95,10 @@ def _controller(args: argparse.Namespace) -> int:
 def _to_bus(args: argparse.Namespace) -> int:
     import dataclasses
 
-    from drivers.registry import DEFAULT_BUS_TOML, BusConfig, open_bus
-    from rig.config import apply_overrides, from_table, load_toml
-    from rig.errors import ConfigError
-    from rig.replay import play_frames, recorded_frames
+    from roller_rig.drivers.registry import DEFAULT_BUS_TOML, BusConfig, open_bus
+    from roller_rig.rig.config import apply_overrides, from_table, load_toml
+    from roller_rig.rig.errors import ConfigError
+    from roller_rig.rig.tools.replay import play_frames, recorded_frames
 
     path = args.bus if args.bus is not None else DEFAULT_BUS_TOML
     doc = load_toml(path)

@@ -19,7 +19,7 @@ from types import FrameType
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
-    from rig.daemon import Daemon
+    from roller_rig.rig.daemon.daemon import Daemon
 
 NAME = "run"
 HELP = "run the rig daemon (control loop, safety, recorder, zenoh operator interface)"
@@ -55,10 +55,10 @@ def _print_events(daemon: Daemon) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from rig.daemon import Daemon, load_rig_config
-    from rig.errors import ConfigError
-    from rig.operator import OperatorInterface
-    from rig.rt import ThreadRaiser, set_helper_rt
+    from roller_rig.rig.daemon.daemon import Daemon, load_rig_config
+    from roller_rig.rig.daemon.operator import OperatorInterface
+    from roller_rig.rig.errors import ConfigError
+    from roller_rig.rig.runtime.rt import ThreadRaiser, set_helper_rt
 
     if args.duration is not None and not args.duration > 0:
         raise ConfigError(f"--duration must be > 0 s, got {args.duration}")

@@ -6,7 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
-from rig.errors import RigError
+from roller_rig.rig.errors import RigError
 
 NAME = "sim"
 HELP = "closed-loop simulation: `rig sim step` (Figures 8 and 9)"
@@ -30,9 +30,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from control.cascade import load_controller_params
-    from plant.closedloop import nrms_difference, settling_time, simulate_step
-    from plant.params import load_plant_params
+    from roller_rig.control.cascade import load_controller_params
+    from roller_rig.control.closedloop import nrms_difference, settling_time, simulate_step
+    from roller_rig.plant.params import load_plant_params
 
     models = args.model or ["nonlinear"]
     if not args.v_roller > 0.0:
@@ -73,7 +73,7 @@ def run(args: argparse.Namespace) -> int:
         Path(args.json).write_text(json.dumps(data))
         print(f"wrote {args.json}")
     if args.plot:
-        from plant.plots import plot_step
+        from roller_rig.control.plots import plot_step
 
         plot_step(list(results.values()), args.plot, c.tau_max)
         print(f"wrote {args.plot}")

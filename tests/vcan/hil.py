@@ -218,7 +218,7 @@ if s != 1.0:
     time.monotonic = lambda: monotonic_ns() * 1e-9
     time.perf_counter = lambda: perf_counter_ns() * 1e-9
     time.sleep = lambda d: _sl(d / s if d > 0 else 0.0)
-from rig.cli import main
+from roller_rig.rig.cli import main
 sys.exit(main())
 """
 """``python -c LAUNCH <scale> <rig arguments>``: ``rig`` on a clock slowed to ``scale``."""
@@ -285,9 +285,9 @@ class HilRig:
     operator client, the plant's fault session and (optionally) a wire monitor."""
 
     def __init__(self, settings: HilSettings) -> None:
-        from drivers.zenoh_session import ZenohSessionConfig, open_session
-        from rig.daemon import OperatorConfig
-        from rig.operator import OperatorClient
+        from roller_rig.drivers.zenoh_session import ZenohSessionConfig, open_session
+        from roller_rig.rig.daemon.daemon import OperatorConfig
+        from roller_rig.rig.daemon.operator import OperatorClient
 
         self.s = settings
         scale = settings.scale
@@ -365,7 +365,7 @@ class HilRig:
 
     def fault(self, kind: str, frame: str | None = None, duration: float = 0.0) -> str:
         """Inject a fault in the plant now; returns the plant's answer."""
-        from rig.faults import Fault, FaultKind, send_fault
+        from roller_rig.rig.sim.faults import Fault, FaultKind, send_fault
 
         return send_fault(self._fault_session, self.channel,
                           Fault(None, FaultKind(kind), duration, frame), timeout_s=5.0)

@@ -75,15 +75,15 @@ def _end(proc: subprocess.Popen[str], name: str) -> str:
 
 def record(work: Path) -> Path:
     """Run the scenario; return the recording's path (inside ``work``)."""
-    from rig.daemon import load_operator_config
-    from rig.operator import OperatorClient
+    from roller_rig.rig.daemon.daemon import load_operator_config
+    from roller_rig.rig.daemon.operator import OperatorClient
 
     bus_port, op_port, cmd_port = _free_port(), _free_port(), _free_port()
     channel = f"replay{uuid.uuid4().hex[:8]}"
     rec_dir = work / "rec"
     listen_bus = f'["tcp/127.0.0.1:{bus_port}"]'
     op_endpoint = f"tcp/127.0.0.1:{op_port}"
-    rig = [sys.executable, "-c", "import sys; from rig.cli import main; sys.exit(main())"]
+    rig = [sys.executable, "-m", "roller_rig.rig.cli"]
     daemon = subprocess.Popen(
         [*rig, "run",
          "--set", f'bus.channel="{channel}"',
@@ -141,7 +141,7 @@ def record(work: Path) -> Path:
 
 def write_reference(log: Path) -> None:
     """Check that the log replays exactly, then write reference.mcap and expected.json."""
-    from rig.replay import load_replay_log, replay
+    from roller_rig.rig.tools.replay import load_replay_log, replay
 
     data = load_replay_log(log)
     result = replay(data)

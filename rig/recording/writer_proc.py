@@ -35,8 +35,14 @@ import sys
 import time
 from typing import Any, Final
 
-from rig.recorder import RecorderConfig, _Counters, _FileContext, _McapFile, wait_for_gap
-from rig.recorder_link import Link
+from roller_rig.rig.recording.link import Link
+from roller_rig.rig.recording.recorder import (
+    RecorderConfig,
+    _Counters,
+    _FileContext,
+    _McapFile,
+    wait_for_gap,
+)
 
 _REPORT_S: Final = 0.02
 """Longest time between two counter reports while messages arrive [s]."""

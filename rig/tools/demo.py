@@ -23,9 +23,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any
 
-from rig.errors import OperationError, RigError
+from roller_rig.rig.errors import OperationError, RigError
 
-RIG = [sys.executable, "-m", "rig.cli"]
+RIG = [sys.executable, "-m", "roller_rig.rig.cli"]
 
 
 @dataclass(frozen=True)
@@ -66,7 +66,7 @@ def vcan_available() -> bool:
 
 def _plant_recording(log: Path) -> Path | None:
     """The recording ``rig plant`` named in its output ``log`` (None if none)."""
-    from rig.cli.cmd_plant import RECORDING_LINE
+    from roller_rig.rig.sim.simulator import RECORDING_LINE
 
     try:
         text = log.read_text()
@@ -141,8 +141,8 @@ def run_demo(
     say: Callable[[str], None] = print,
 ) -> DemoResult:
     """Run the main job; returns what it produced. Raises RigError on failure."""
-    from rig.daemon import load_rig_config
-    from rig.operator import OperatorClient
+    from roller_rig.rig.daemon.daemon import load_rig_config
+    from roller_rig.rig.daemon.operator import OperatorClient
 
     if transport == "auto":
         transport = "vcan" if vcan_available() else "zenoh"
@@ -406,7 +406,7 @@ def _summarise(
     ``since_ns`` (``time.monotonic_ns``, the clock of the daemon's log times)."""
     import numpy as np
 
-    from rig.logread import load_topic
+    from roller_rig.rig.recording.reader import load_topic
 
     if recording is None or not recording.exists():
         raise RigError("the daemon reported no recording; nothing to plot")

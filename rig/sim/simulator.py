@@ -52,23 +52,36 @@ import can
 import numpy as np
 from numpy.typing import NDArray
 
-from drivers.can_link import BusFactory, error_frame
-from drivers.can_plant import TX_FRAMES, PlantCanInterface
-from drivers.can_rig import WHEELS, ConverterState, LaserState, PlantState, RollerState
-from drivers.codec import Codec
-from drivers.registry import DEFAULT_BUS_TOML, BusConfig
-from drivers.zenoh_session import ZenohSessionConfig, open_session
-from plant.integrate import Ros2
-from plant.linear import STATE_NAMES
-from plant.nonlinear import make_rhs
-from plant.params import PlantParams, load_plant_params
-from rig.config import CONFIG_DIR, apply_overrides, bounded, from_table, load_toml
-from rig.errors import ConfigError, InitializationError, RigError
-from rig.faults import LASER_FRAMES, Fault, FaultKind, fault_from_json, fault_key, status_key
-from rig.loop import Loop, LoopResult
-from rig.loopstats import LoopStats
-from rig.recorder import Field, Recorder, RecorderConfig, RecorderStatus, shipper_rt
-from rig.rt import LoopConfig, describe, loop_config_from_doc
+from roller_rig.drivers.can_link import BusFactory, error_frame
+from roller_rig.drivers.can_plant import TX_FRAMES, PlantCanInterface
+from roller_rig.drivers.can_rig import WHEELS, ConverterState, LaserState, PlantState, RollerState
+from roller_rig.drivers.codec import Codec
+from roller_rig.drivers.registry import DEFAULT_BUS_TOML, BusConfig
+from roller_rig.drivers.zenoh_session import ZenohSessionConfig, open_session
+from roller_rig.plant.integrate import Ros2
+from roller_rig.plant.linear import STATE_NAMES
+from roller_rig.plant.nonlinear import make_rhs
+from roller_rig.plant.params import PlantParams, load_plant_params
+from roller_rig.rig.config import CONFIG_DIR, apply_overrides, bounded, from_table, load_toml
+from roller_rig.rig.errors import ConfigError, InitializationError, RigError
+from roller_rig.rig.recording.recorder import (
+    Field,
+    Recorder,
+    RecorderConfig,
+    RecorderStatus,
+    shipper_rt,
+)
+from roller_rig.rig.runtime.loop import Loop, LoopResult
+from roller_rig.rig.runtime.rt import LoopConfig, describe, loop_config_from_doc
+from roller_rig.rig.runtime.stats import LoopStats
+from roller_rig.rig.sim.faults import (
+    LASER_FRAMES,
+    Fault,
+    FaultKind,
+    fault_from_json,
+    fault_key,
+    status_key,
+)
 
 DEFAULT_PLANT_SIM_TOML = CONFIG_DIR / "plant-sim.toml"
 
@@ -78,6 +91,10 @@ OVERRIDE_SECTIONS = (*PLANT_SIM_TABLES, "bus")
 """Sections a ``section.key=value`` override of :func:`load_setup` may name."""
 
 # Topics of the plant's recording (docs/plant-sim.md, "Recording").
+RECORDING_LINE = "plant: recording to "
+"""The line `rig plant` prints on stdout, followed by the recording's path, when it
+records: a parent process (the demo) reads the path from it."""
+
 TOPIC_CAN_RX = "/can/rx"
 TOPIC_CAN_TX = "/can/tx"
 TOPIC_STATE = "/plant/state"

@@ -39,7 +39,7 @@ from typing import Any, Final
 
 import numpy as np
 
-from rig import logread as lr
+from roller_rig.rig.recording import reader as lr
 
 SPLIT_MIN_BYTES: Final = 4 << 20
 """Smallest file read on two CPUs [B] (about 20 s of the daemon's recording): below it

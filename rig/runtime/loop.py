@@ -31,8 +31,14 @@ import time
 from dataclasses import dataclass
 from typing import Protocol
 
-from rig.loopstats import LoopStats, LoopStatsSummary
-from rig.rt import LoopConfig, RtResult, apply_realtime, gc_paused, switch_interval
+from roller_rig.rig.runtime.rt import (
+    LoopConfig,
+    RtResult,
+    apply_realtime,
+    gc_paused,
+    switch_interval,
+)
+from roller_rig.rig.runtime.stats import LoopStats, LoopStatsSummary
 
 
 class Cycle(Protocol):

@@ -36,7 +36,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
 
-from rig.config import CONFIG_DIR, bounded, from_table, load_toml
+from roller_rig.rig.config import CONFIG_DIR, bounded, from_table, load_toml
 
 MCL_CURRENT = 1
 """mlockall flag: lock every page mapped now (linux/mman.h)."""

@@ -51,8 +51,8 @@ from mcap.records import (
 )
 from mcap.stream_reader import CRCValidationError, StreamReader, breakup_chunk
 
-from rig.errors import LogFormatError
-from rig.recorder import (
+from roller_rig.rig.errors import LogFormatError
+from roller_rig.rig.recording.recorder import (
     CAN_FRAME_SCHEMA,
     FAULT_SCHEMA,
     RECORDER_STATUS_TOPIC,
@@ -1044,7 +1044,9 @@ def _scan_log_fast(
 ) -> LogScan:
     want = set(topics) | set(cols)
     if cols and not topics:  # columns only: a long file is read on two CPUs
-        from rig.logread_split import scan_split  # here: that module imports this one
+        from roller_rig.rig.recording.reader_split import (
+            scan_split,  # here: that module imports this one
+        )
 
         try:
             split = scan_split(path, want, cols)

@@ -16,12 +16,12 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from control.cascade import ControllerParams, reset_state, step
-from plant.integrate import Ros2, ZohLinear
-from plant.linear import state_space
-from plant.nonlinear import make_rhs
-from plant.params import PlantParams
-from rig.signals import LaserMeasurement, LateralReference
+from roller_rig.control.cascade import ControllerParams, reset_state, step
+from roller_rig.plant.integrate import Ros2, ZohLinear
+from roller_rig.plant.linear import state_space
+from roller_rig.plant.nonlinear import make_rhs
+from roller_rig.plant.params import PlantParams
+from roller_rig.rig.signals import LaserMeasurement, LateralReference
 
 Array = NDArray[np.float64]
 MODELS = ("linear", "nonlinear")

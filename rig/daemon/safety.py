@@ -30,7 +30,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from rig.config import CONFIG_DIR, bounded, from_table, load_toml
+from roller_rig.rig.config import CONFIG_DIR, bounded, from_table, load_toml
 
 
 class State(enum.IntEnum):

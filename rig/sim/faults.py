@@ -42,9 +42,9 @@ from enum import Enum
 from pathlib import Path
 from typing import Any
 
-from drivers.can_plant import TX_FRAMES
-from rig.config import load_toml
-from rig.errors import ConfigError
+from roller_rig.drivers.can_plant import TX_FRAMES
+from roller_rig.rig.config import load_toml
+from roller_rig.rig.errors import ConfigError
 
 
 class FaultKind(Enum):

@@ -59,7 +59,7 @@ import can
 import numpy as np
 import numpy.typing as npt
 
-from control.cascade import (
+from roller_rig.control.cascade import (
     RESET_STATE,
     BridgeState,
     CascadeState,
@@ -67,8 +67,8 @@ from control.cascade import (
     params_from_document,
     step_bridge,
 )
-from rig import logread
-from rig.errors import ConfigError, LogFormatError
+from roller_rig.rig.errors import ConfigError, LogFormatError
+from roller_rig.rig.recording import reader as logread
 
 TOPIC_LASER = "/meas/laser"
 TOPIC_REFERENCE = "/ref/lateral"
@@ -558,7 +558,7 @@ def replay(log: ReplayLog, params: ControllerParams | None = None) -> ReplayResu
 
 def load_params_file(path: str | Path) -> ControllerParams:
     """A control.toml-style file (table ``[controller]``), as ``--config`` takes it."""
-    from control.cascade import load_controller_params
+    from roller_rig.control.cascade import load_controller_params
 
     return load_controller_params(path)
 
@@ -677,7 +677,7 @@ def play_frames(
         try:
             bus.send(_message(f))
         except can.CanError as exc:
-            from rig.errors import OperationError
+            from roller_rig.rig.errors import OperationError
 
             raise OperationError(f"sending frame {sent} (id 0x{f.can_id:X}) failed: {exc}") from exc
         sent += 1

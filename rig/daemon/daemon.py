@@ -41,7 +41,7 @@ from typing import Any
 
 import can
 
-from control.cascade import (
+from roller_rig.control.cascade import (
     RESET_STATE,
     CascadeOutput,
     CascadeState,
@@ -49,18 +49,13 @@ from control.cascade import (
     params_from_document,
     step,
 )
-from drivers.can_link import BusFactory
-from drivers.can_rig import RigCanInterface, RigHealth
-from drivers.codec import Codec
-from drivers.registry import BusConfig
-from drivers.zenoh_session import ZenohSessionConfig
-from rig.config import CONFIG_DIR, apply_overrides, bounded, from_table, load_toml
-from rig.errors import ConfigError, InitializationError, OperationError, RigError
-from rig.loop import Loop, LoopResult
-from rig.loopstats import LoopStats, LoopStatsSummary, check_warnings
-from rig.recorder import Field, Recorder, RecorderConfig, RecorderStatus, shipper_rt
-from rig.rt import LoopConfig, RtResult, describe, loop_config_from_doc
-from rig.safety import (
+from roller_rig.drivers.can_link import BusFactory
+from roller_rig.drivers.can_rig import RigCanInterface, RigHealth
+from roller_rig.drivers.codec import Codec
+from roller_rig.drivers.registry import BusConfig
+from roller_rig.drivers.zenoh_session import ZenohSessionConfig
+from roller_rig.rig.config import CONFIG_DIR, apply_overrides, bounded, from_table, load_toml
+from roller_rig.rig.daemon.safety import (
     RecentCount,
     Request,
     RequestResult,
@@ -72,7 +67,18 @@ from rig.safety import (
     Transition,
     safety_config_from_doc,
 )
-from rig.signals import ZERO_TORQUE, LaserMeasurement, LateralReference, TorqueCommand
+from roller_rig.rig.errors import ConfigError, InitializationError, OperationError, RigError
+from roller_rig.rig.recording.recorder import (
+    Field,
+    Recorder,
+    RecorderConfig,
+    RecorderStatus,
+    shipper_rt,
+)
+from roller_rig.rig.runtime.loop import Loop, LoopResult
+from roller_rig.rig.runtime.rt import LoopConfig, RtResult, describe, loop_config_from_doc
+from roller_rig.rig.runtime.stats import LoopStats, LoopStatsSummary, check_warnings
+from roller_rig.rig.signals import ZERO_TORQUE, LaserMeasurement, LateralReference, TorqueCommand
 
 DEFAULT_RIG_TOML = CONFIG_DIR / "rig.toml"
 """The daemon's default top-level configuration file."""

@@ -71,10 +71,10 @@ from mcap.data_stream import RecordBuilder
 from mcap.records import Message, MessageIndex
 from mcap.writer import CompressionType, IndexType, Writer
 
-from rig.config import CONFIG_DIR, bounded, from_table, load_toml
-from rig.errors import ConfigError, InitializationError, OperationError
-from rig.recorder_link import Link
-from rig.rt import LoopConfig, RtResult, set_affinity, set_sched_fifo
+from roller_rig.rig.config import CONFIG_DIR, bounded, from_table, load_toml
+from roller_rig.rig.errors import ConfigError, InitializationError, OperationError
+from roller_rig.rig.recording.link import Link
+from roller_rig.rig.runtime.rt import LoopConfig, RtResult, set_affinity, set_sched_fifo
 
 CAN_FRAME_SCHEMA: Final = "rig.CanFrame"
 """Schema name of CAN frame channels (see :meth:`Recorder.register_frame_channel`)."""
@@ -490,6 +490,9 @@ def _start_small_stack(thread: threading.Thread) -> None:
             threading.stack_size(old)
 
 
+WRITER_MODULE: Final = "roller_rig.rig.recording.writer_proc"
+"""The writer process's module, run with ``python -m``."""
+
 _COMPRESSION: Final = {
     "zstd": CompressionType.ZSTD,
     "lz4": CompressionType.LZ4,
@@ -903,7 +906,7 @@ class Recorder:
         ours, theirs = socket.socketpair()
         try:
             proc = subprocess.Popen(
-                [sys.executable, "-m", "rig.recorder_proc", str(theirs.fileno())],
+                [sys.executable, "-m", WRITER_MODULE, str(theirs.fileno())],
                 pass_fds=(theirs.fileno(),),
                 stdin=subprocess.DEVNULL,
             )

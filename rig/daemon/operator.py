@@ -38,11 +38,11 @@ from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass
 from typing import Any
 
-from drivers.zenoh_session import ZenohSessionConfig, open_session
-from rig.daemon import Daemon, LoopCommand, OperatorConfig
-from rig.errors import OperationError, RigError
-from rig.rt import set_helper_rt
-from rig.safety import Request, State
+from roller_rig.drivers.zenoh_session import ZenohSessionConfig, open_session
+from roller_rig.rig.daemon.daemon import Daemon, LoopCommand, OperatorConfig
+from roller_rig.rig.daemon.safety import Request, State
+from roller_rig.rig.errors import OperationError, RigError
+from roller_rig.rig.runtime.rt import set_helper_rt
 
 LOOP_COMMANDS: Mapping[str, Request] = {
     "enable": Request.ENABLE,

@@ -1,4 +1,5 @@
-"""``rig log info`` and ``rig log export``; the candump export read by python-can."""
+"""``rig log info`` and ``rig log export`` (csv, candump through stdout and a topic,
+errors); the frame formats read back by python-can: tests/test_log_export.py."""
 
 from __future__ import annotations
 
@@ -9,7 +10,6 @@ import can
 import pytest
 
 from roller_rig.rig.cli import main
-from roller_rig.rig.cli.cmd_log import candump_line
 from roller_rig.rig.recording.recorder import Field, Recorder, RecorderConfig
 
 T0 = 1_436_509_052_249_713_000  # the candump example's time [ns]
@@ -98,7 +98,7 @@ def test_export_candump_is_read_by_python_can(tmp_path: Path) -> None:
     assert main(["log", "export", str(path), "--format", "candump", "-o", str(out)]) == 0
     first = out.read_text().splitlines()[0]
     assert first == "(1436509052.249713) vcan0 123#DEADBEEF R"
-    msgs = list(can.LogReader(str(out)))
+    msgs = list(can.LogReader(str(out)))  # chosen by the .log suffix: candump -L
     assert len(msgs) == len(FRAMES)
     for msg, (ch, dt, can_id, fd, ext, brs, esi, data) in zip(msgs, FRAMES, strict=True):
         assert msg.arbitration_id == can_id
@@ -107,12 +107,6 @@ def test_export_candump_is_read_by_python_can(tmp_path: Path) -> None:
         assert (msg.bitrate_switch, msg.error_state_indicator) == (brs, esi)
         assert msg.is_rx == (ch == "rx") and msg.channel == "vcan0"
         assert msg.timestamp == pytest.approx((T0 + dt) * 1e-9, abs=1e-6)
-    # python-can's own writer produces the same lines for these frames
-    ref = tmp_path / "ref.log"
-    with can.CanutilsLogWriter(str(ref)) as writer:
-        for msg in msgs:
-            writer.on_message_received(msg)
-    assert ref.read_text() == out.read_text()
 
 
 def test_export_candump_of_one_topic(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -124,12 +118,6 @@ def test_export_candump_of_one_topic(tmp_path: Path, capsys: pytest.CaptureFixtu
         "(1436509052.249714) vcan0 7FF# T",
         "(1436509052.249716) vcan0 101##1000102030405060708090A0B T",
     ]
-
-
-def test_candump_line_for_an_error_frame() -> None:
-    # candump prints error frames with CAN_ERR_FLAG in the id and no direction
-    line = candump_line(T0, "can0", 0x4, False, True, False, False, False, bytes(8), "rx")
-    assert line == "(1436509052.249713) can0 20000004#0000000000000000\n"
 
 
 def test_export_errors(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -147,5 +135,9 @@ def test_export_errors(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> No
     rec.start(only)
     rec.push(cid, T0, (1.0,))
     rec.stop()
-    assert main(["log", "export", str(only), "--format", "candump"]) == 2
-    assert "no CAN frame channel" in capsys.readouterr().err
+    for fmt in ("candump", "asc"):
+        assert main(["log", "export", str(only), "--format", fmt]) == 2
+        assert "no CAN frame channel" in capsys.readouterr().err
+    assert main(["log", "export", str(path), "--format", "blf", "-o", str(tmp_path / "x.blf"),
+                 "--topic", "/laser"]) == 2
+    assert "'/laser' is not a CAN frame channel" in capsys.readouterr().err

@@ -1,25 +1,33 @@
-"""``rig log``: look into a recording (info) and convert it (export to csv or candump)."""
+"""``rig log``: look into a recording (info) and convert it (export to csv, or its CAN
+frames to candump, ASC or BLF through python-can's log writers)."""
 
 from __future__ import annotations
 
 import argparse
 import contextlib
 import csv
+import io
 import json
 import os
 import sys
 from collections.abc import Iterator
 from pathlib import Path
-from typing import IO, Any
+from typing import IO, TYPE_CHECKING, Any, TextIO, cast
 
 from roller_rig.rig.errors import LogFormatError
+
+if TYPE_CHECKING:
+    import can
 
 NAME = "log"
 HELP = "inspect and export MCAP recordings (info, export)"
 
-_CAN_ERR_FLAG = 0x20000000
-_CANFD_BRS = 0x01
-_CANFD_ESI = 0x02
+FRAME_FORMATS = ("candump", "asc", "blf")
+"""The CAN-frame export formats: python-can's CanutilsLogWriter, ASCWriter, BLFWriter."""
+
+PLAUSIBLE_EPOCH_NS = 946_684_800 * 1_000_000_000
+"""2000-01-01 00:00 UTC [ns]: log times below it are not Unix time (an old recording
+whose log time is the monotonic clock)."""
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -29,15 +37,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     info.add_argument("log", type=Path, metavar="LOG.mcap")
     export = sub.add_parser(
-        "export", help="write a topic as csv, or the CAN frames in candump's log format"
+        "export",
+        help="write a topic as csv, or the CAN frames as a candump log, ASC or BLF file",
     )
     export.add_argument("log", type=Path, metavar="LOG.mcap")
-    export.add_argument("--format", required=True, choices=("csv", "candump"))
+    export.add_argument("--format", required=True, choices=("csv", *FRAME_FORMATS))
     export.add_argument(
         "--topic",
-        help="topic to export (csv: required; candump: one frame channel, default all)",
+        help="topic to export (csv: required; candump, asc, blf: one frame channel, "
+        "default all)",
     )
-    export.add_argument("-o", "--output", type=Path, help="output file (default: stdout)")
+    export.add_argument(
+        "-o", "--output", type=Path, help="output file (default: stdout; blf needs a file)"
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -128,71 +140,135 @@ def _cell(value: Any) -> Any:
 
 
 def _export(args: argparse.Namespace) -> int:
-    from roller_rig.rig.recording.reader import iter_frames, iter_messages, read_info
+    from roller_rig.rig.recording.reader import iter_messages, read_info
 
-    if args.format == "csv":
-        if not args.topic:
-            topics = ", ".join(c.topic for c in read_info(args.log).channels)
-            raise LogFormatError(f"--format csv needs --topic; topics are {topics}")
-        info = read_info(args.log)
-        chan = next((c for c in info.channels if c.topic == args.topic), None)
-        if chan is None:
-            topics = ", ".join(c.topic for c in info.channels)
-            raise LogFormatError(f"{args.log}: no topic {args.topic!r}; topics are {topics}")
-        with _output(args.output) as out:
-            writer = csv.writer(out, lineterminator="\n")
-            writer.writerow(["t_ns", *chan.fields])
-            for m in iter_messages(args.log, args.topic):
-                writer.writerow([m.log_time_ns, *(_cell(m.data.get(f)) for f in chan.fields)])
-        return 0
+    if args.format in FRAME_FORMATS:
+        return _export_frames(args)
+    if not args.topic:
+        topics = ", ".join(c.topic for c in read_info(args.log).channels)
+        raise LogFormatError(f"--format csv needs --topic; topics are {topics}")
+    info = read_info(args.log)
+    chan = next((c for c in info.channels if c.topic == args.topic), None)
+    if chan is None:
+        topics = ", ".join(c.topic for c in info.channels)
+        raise LogFormatError(f"{args.log}: no topic {args.topic!r}; topics are {topics}")
     with _output(args.output) as out:
-        for fr in iter_frames(args.log, args.topic):
-            out.write(
-                candump_line(
-                    fr.t_ns,
-                    fr.bus,
-                    fr.can_id,
-                    fr.is_extended,
-                    fr.is_error,
-                    fr.is_fd,
-                    fr.bitrate_switch,
-                    fr.error_state_indicator,
-                    fr.data,
-                    fr.direction,
-                )
-            )
+        writer = csv.writer(out, lineterminator="\n")
+        writer.writerow(["t_ns", *chan.fields])
+        for m in iter_messages(args.log, args.topic):
+            writer.writerow([m.log_time_ns, *(_cell(m.data.get(f)) for f in chan.fields)])
     return 0
 
 
-def candump_line(
-    t_ns: int,
-    bus: str,
-    can_id: int,
-    is_extended: bool,
-    is_error: bool,
-    is_fd: bool,
-    bitrate_switch: bool,
-    error_state_indicator: bool,
-    data: bytes,
-    direction: str,
-) -> str:
-    """One line of candump's log format (``candump -L``), with python-can's R/T suffix.
+class _KeepOpen(io.TextIOBase):
+    """Standard output for a python-can writer, which closes its file when it stops:
+    closing this one flushes standard output and leaves it open."""
 
-    ``(1436509052.249713) vcan0 123#DEADBEEF R``; CAN FD frames ``123##<flags><data>``;
-    29-bit ids as 8 hex digits; error frames with CAN_ERR_FLAG set in the id.
-    """
-    sec, rem = divmod(t_ns, 1_000_000_000)
-    stamp = f"({sec}.{rem // 1000:06d})"
-    if is_error:
-        ident = f"{_CAN_ERR_FLAG | can_id:08X}"
-    elif is_extended:
-        ident = f"{can_id:08X}"
+    def writable(self) -> bool:
+        return True
+
+    def write(self, s: str) -> int:
+        return sys.stdout.write(s)
+
+    def flush(self) -> None:
+        sys.stdout.flush()
+
+    def close(self) -> None:
+        self.flush()
+
+
+def _frame_writer(fmt: str, output: Path | None) -> can.io.generic.MessageWriter:
+    """python-can's writer of ``fmt`` on ``output`` (stdout when None)."""
+    import can
+
+    if fmt == "blf":
+        if output is None:
+            raise LogFormatError(
+                "--format blf needs -o/--output FILE (binary, and its header is "
+                "completed when the file is closed)"
+            )
+        try:
+            fh = output.open("wb")
+        except OSError as exc:
+            raise LogFormatError(f"{output}: cannot write: {exc}") from exc
+        if not fh.seekable():
+            fh.close()
+            raise LogFormatError(f"{output}: BLF needs a regular (seekable) file")
+        return can.BLFWriter(fh)
+    if output is None:
+        text = cast(TextIO, _KeepOpen())
     else:
-        ident = f"{can_id:03X}"
-    if is_fd:
-        flags = (_CANFD_BRS if bitrate_switch else 0) | (_CANFD_ESI if error_state_indicator else 0)
-        payload = f"#{flags:X}{data.hex().upper()}"
-    else:
-        payload = data.hex().upper()
-    suffix = "" if is_error else (" T" if direction == "tx" else " R")
-    return f"{stamp} {bus} {ident}#{payload}{suffix}\n"
+        try:
+            text = output.open("w", newline="")
+        except OSError as exc:
+            raise LogFormatError(f"{output}: cannot write: {exc}") from exc
+    if fmt == "asc":
+        return can.ASCWriter(text)
+    return can.CanutilsLogWriter(text)
+
+
+def _export_frames(args: argparse.Namespace) -> int:
+    """The CAN frames (of ``--topic``, or of every frame channel) in file order, as
+    python-can messages (rig/tools/playback.py frame_message) through python-can's
+    writer of ``--format``. Warns on stderr, without failing, about log times before
+    2000 (an old recording), frames earlier than the one before them, and two buses
+    that ASC and BLF would write as one channel."""
+    from can.util import channel2int
+
+    from roller_rig.rig.recording.reader import iter_frames
+    from roller_rig.rig.tools.playback import frame_message
+
+    fmt = args.format
+    name = {"candump": "candump log", "asc": "ASC file", "blf": "BLF file"}[fmt]
+    numbered = fmt in ("asc", "blf")
+    buses: dict[str, int] = {}  # bus name -> python-can's channel number
+    last_ns: int | None = None
+    backwards = 0
+    with _frame_writer(fmt, args.output) as writer:
+        for fr in iter_frames(args.log, args.topic):
+            if last_ns is None:
+                if fr.t_ns < PLAUSIBLE_EPOCH_NS:
+                    _warn(_old_time_base(args.log, fr.t_ns, fmt, name))
+            elif fr.t_ns < last_ns:
+                backwards += 1
+            last_ns = fr.t_ns if last_ns is None else max(last_ns, fr.t_ns)
+            if numbered and fr.bus not in buses:
+                number = channel2int(fr.bus) or 0  # python-can writes no number as 0
+                same = [b for b, n in buses.items() if n == number]
+                buses[fr.bus] = number
+                if same:
+                    _warn(
+                        f"buses {same[0]!r} and {fr.bus!r} are the same channel "
+                        f"({number + 1}) in the {name}: python-can numbers a bus by the "
+                        "digits its name ends with"
+                    )
+            writer.on_message_received(frame_message(fr))
+    if backwards:
+        kept = (
+            "python-can's candump writer gives each the time of the latest frame before it"
+            if fmt == "candump"
+            else f"the {name} holds them out of time order"
+        )
+        _warn(f"{args.log}: {backwards} frame(s) have a log time earlier than a frame "
+              f"before them in the file; {kept}")
+    return 0
+
+
+def _old_time_base(path: Path, t_ns: int, fmt: str, name: str) -> str:
+    text = (
+        f"{path}: the frames' log times start at {_fmt_time(t_ns)} s, before 2000-01-01: "
+        f"an old recording whose log time is the monotonic clock (time since boot), not "
+        f"Unix time; the {name}'s time stamps are that clock"
+    )
+    if fmt == "blf":
+        text += (
+            ", relative to the first frame's millisecond (a BLF header holds no date "
+            "before 1990)"
+        )
+    elif fmt == "asc":
+        text += ", and its start date is 1970-01-01 plus that time"
+    return text
+
+
+def _warn(text: str) -> None:
+    print(f"warning: {text}", file=sys.stderr, flush=True)

@@ -5,11 +5,15 @@
                         [--set bus.KEY=VALUE ...] [--mirror] [--speed 1.0]
                         [--direction rx|tx|both]
 
-Controller replay (rig/replay.py) prints the compared cycles, how the start state was
+Controller replay (rig/tools/replay.py) prints the compared cycles, how the start state was
 found, max |diff| and RMS per bridge and the first diverging cycle. Exit status: 0 when
 the log's own configuration reproduces the logged commands exactly (or, with
 ``--config``, after evaluating the other tuning), 1 when the log's own configuration
 does not reproduce them (the controller changed), 2 on an error.
+
+``--to-bus`` (rig/tools/playback.py) sends the recorded frames with python-can's
+``MessageSync`` timing and prints how many it sent, the wall time and the largest
+lateness; exit status 0, or 2 on an error.
 """
 
 from __future__ import annotations
@@ -98,7 +102,7 @@ def _to_bus(args: argparse.Namespace) -> int:
     from roller_rig.drivers.registry import DEFAULT_BUS_TOML, BusConfig, open_bus
     from roller_rig.rig.config import apply_overrides, from_table, load_toml
     from roller_rig.rig.errors import ConfigError
-    from roller_rig.rig.tools.replay import play_frames, recorded_frames
+    from roller_rig.rig.tools.playback import play_frames, recorded_frames
 
     path = args.bus if args.bus is not None else DEFAULT_BUS_TOML
     doc = load_toml(path)

@@ -1,8 +1,8 @@
-"""Log replay: re-run the controller on a recording, and play its CAN frames onto a bus.
+"""Controller replay: re-run the controller on a recording (``rig replay LOG.mcap``).
 
-Controller replay (``rig replay LOG.mcap``, docs/logging.md "Replay"). The daemon
-records, every cycle and with the same log time, the controller's inputs and outputs
-(rig/daemon.py, docs/logging.md "The daemon's channels"):
+docs/logging.md "Replay". The daemon records, every cycle and with the same log time,
+the controller's inputs and outputs (rig/daemon.py, docs/logging.md "The daemon's
+channels"):
 
 * ``/meas/laser``   y_f, psi_f, y_r, psi_r: the measurement given to the controller;
 * ``/ref/lateral``  y_ref_f, y_ref_r: the reference after the slew limit;
@@ -39,9 +39,8 @@ A cycle missing from some of the five channels (the recorder dropped a message: 
 queue was full) breaks the chain of states; the replay then re-seeds the state from
 the log in the same way after the gap and excludes the cycles in between.
 
-Bus replay (``rig replay LOG.mcap --to-bus``): :func:`play_frames` sends the recorded
-raw frames (``rig.CanFrame`` channels, rx, tx or both) onto a python-can bus with their
-original relative timing (scaled by ``speed``), as can-utils' canplayer does.
+Playing the recorded frames onto a bus (``rig replay LOG.mcap --to-bus``) is
+rig/tools/playback.py.
 """
 
 from __future__ import annotations
@@ -50,12 +49,11 @@ import dataclasses
 import json
 import math
 import time
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import can
 import numpy as np
 import numpy.typing as npt
 
@@ -590,96 +588,3 @@ def plot_torques(results: Sequence[tuple[str, ReplayResult]], path: str | Path) 
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=110)
     plt.close(fig)
-
-
-# ---------------------------------------------------------------------------- to the bus
-@dataclass(frozen=True)
-class PlayResult:
-    """What :func:`play_frames` sent: frames, their log-time span [s], the wall time [s]
-    the playback took and the largest lateness of a send against its schedule [s]."""
-
-    frames: int
-    span_s: float
-    wall_s: float
-    max_late_s: float
-
-
-def _message(f: logread.CanFrameRecord) -> can.Message:
-    return can.Message(
-        timestamp=f.t_ns * 1e-9,
-        arbitration_id=f.can_id,
-        is_extended_id=f.is_extended,
-        is_error_frame=f.is_error,
-        is_fd=f.is_fd,
-        bitrate_switch=f.bitrate_switch,
-        error_state_indicator=f.error_state_indicator,
-        dlc=f.dlc,
-        data=f.data,
-    )
-
-
-def recorded_frames(path: str | Path, direction: str = "both") -> list[logread.CanFrameRecord]:
-    """The recording's CAN frames of ``direction`` (rx, tx or both), in log-time order
-    (file order within one log time)."""
-    if direction not in ("rx", "tx", "both"):
-        raise ConfigError(f"direction must be rx, tx or both, got {direction!r}")
-    frames = [
-        f for f in logread.iter_frames(path) if direction == "both" or f.direction == direction
-    ]
-    if not frames:
-        raise LogFormatError(
-            f"{path}: no {direction} CAN frames to play"
-            if direction != "both"
-            else f"{path}: no CAN frames to play"
-        )
-    frames.sort(key=lambda f: f.t_ns)  # stable: file order within one log time
-    return frames
-
-
-def play_frames(
-    frames: Iterable[logread.CanFrameRecord],
-    bus: can.BusABC,
-    speed: float = 1.0,
-    *,
-    clock: Callable[[], float] = time.perf_counter,
-    sleep: Callable[[float], None] = time.sleep,
-    spin_s: float = 0.0005,
-    should_stop: Callable[[], bool] = lambda: False,
-) -> PlayResult:
-    """Send ``frames`` on ``bus`` keeping their relative log-time spacing divided by
-    ``speed`` (2.0 = twice as fast), as canplayer does. Frames are scheduled against
-    the first frame's time, so timing errors do not accumulate; each send sleeps to
-    ``spin_s`` before its time and spins the rest. ``should_stop`` is polled between
-    frames (SIGINT handling)."""
-    if not speed > 0.0 or math.isinf(speed):
-        raise ConfigError(f"--speed must be a finite number > 0, got {speed}")
-    sent = 0
-    t0_log = 0
-    last_log = 0
-    start = clock()
-    max_late = 0.0
-    for f in frames:
-        if should_stop():
-            break
-        if sent == 0:
-            t0_log = f.t_ns
-            start = clock()
-        due = start + (f.t_ns - t0_log) * 1e-9 / speed
-        now = clock()
-        if due - now > spin_s:
-            sleep(due - now - spin_s)
-        now = clock()
-        while now < due:
-            now = clock()
-        late = now - due
-        if late > max_late:
-            max_late = late
-        try:
-            bus.send(_message(f))
-        except can.CanError as exc:
-            from roller_rig.rig.errors import OperationError
-
-            raise OperationError(f"sending frame {sent} (id 0x{f.can_id:X}) failed: {exc}") from exc
-        sent += 1
-        last_log = f.t_ns
-    return PlayResult(sent, (last_log - t0_log) * 1e-9 if sent else 0.0, clock() - start, max_late)

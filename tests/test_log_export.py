@@ -16,6 +16,7 @@ from roller_rig.rig.recording.recorder import Recorder, RecorderConfig
 
 T0 = 1_765_000_000_123_456_000  # 2025-12-06 [ns]: a Unix-time recording
 T0_OLD = 20_741_781_224_600  # an old recording's first log time: the monotonic clock [ns]
+BUS = "can2"  # not python-can's default channel of any format
 
 
 @dataclass(frozen=True)
@@ -45,7 +46,7 @@ FRAMES = [
 ]
 
 
-def _record(path: Path, t0: int, frames: list[F], bus: str = "vcan0", tx_bus: str = "") -> None:
+def _record(path: Path, t0: int, frames: list[F], bus: str = BUS, tx_bus: str = "") -> None:
     rec = Recorder(RecorderConfig(chunk_size=2048))
     ch = {
         "rx": rec.register_frame_channel("/can/rx", bus=bus, direction="rx"),
@@ -101,7 +102,7 @@ def test_export_reads_back_with_python_can(tmp_path: Path, fmt: str,
     out = _export(tmp_path, log, fmt)
     assert capsys.readouterr().err == ""  # a Unix-time recording: no warning
     msgs = _read(fmt, out)
-    _check_frames(fmt, msgs, FRAMES, "vcan0")
+    _check_frames(fmt, msgs, FRAMES, BUS)
     got = [m.timestamp for m in msgs]
     want = [(T0 + f.dt_ns) * 1e-9 for f in FRAMES]
     if fmt == "asc":
@@ -121,10 +122,10 @@ def test_candump_lines_are_candump_l(tmp_path: Path) -> None:
     log = tmp_path / "r.mcap"
     _record(log, T0, FRAMES)
     lines = _export(tmp_path, log, "candump").read_text().splitlines()
-    assert lines[0] == "(1765000000.123456) vcan0 123#DEADBEEF R"
-    assert lines[2] == "(1765000000.125456) vcan0 1ABCDEF0#0001020304050607 R"
-    assert lines[3] == "(1765000000.126456) vcan0 101##1000102030405060708090A0B T"
-    assert lines[6] == "(1765000000.130706) vcan0 20000080#0004000000000000"  # error frame
+    assert lines[0] == "(1765000000.123456) can2 123#DEADBEEF R"
+    assert lines[2] == "(1765000000.125456) can2 1ABCDEF0#0001020304050607 R"
+    assert lines[3] == "(1765000000.126456) can2 101##1000102030405060708090A0B T"
+    assert lines[6] == "(1765000000.130706) can2 20000080#0004000000000000"  # error frame
 
 
 def test_asc_to_stdout_is_complete(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
@@ -138,7 +139,7 @@ def test_asc_to_stdout_is_complete(capsys: pytest.CaptureFixture[str], tmp_path:
     text = tmp_path / "tx.asc"
     text.write_text(out)
     tx = [f for f in FRAMES if f.direction == "tx"]
-    _check_frames("asc", _read("asc", text), tx, "vcan0")
+    _check_frames("asc", _read("asc", text), tx, BUS)
 
 
 @pytest.mark.parametrize("fmt", ["candump", "asc", "blf"])
@@ -152,7 +153,7 @@ def test_old_recording_warns_and_keeps_its_log_time(
     assert err.startswith("warning: ") and "before 2000-01-01" in err
     assert "monotonic clock" in err and err.count("\n") == 1
     msgs = _read(fmt, out)
-    _check_frames(fmt, msgs, FRAMES, "vcan0")
+    _check_frames(fmt, msgs, FRAMES, BUS)
     want = [(T0_OLD + f.dt_ns) * 1e-9 for f in FRAMES]
     got = [m.timestamp for m in msgs]
     if fmt == "candump":

@@ -1,31 +1,19 @@
-"""rig/replay.py and `rig replay`: determinism, another tuning, mid-run starts and gaps,
---to-bus timing on python-can's virtual bus, missing channels, `rig frf --log`."""
+"""rig/tools/replay.py and `rig replay`: determinism, another tuning, mid-run starts and
+gaps, missing channels, `rig frf --log` (--to-bus: tests/test_playback.py)."""
 
 from __future__ import annotations
 
 import dataclasses
-import itertools
 import json
-import threading
-import time
-import uuid
 from pathlib import Path
 
-import can
 import numpy as np
 import pytest
 
 from roller_rig.rig.cli import main
 from roller_rig.rig.errors import LogFormatError
-from roller_rig.rig.recording import reader as logread
 from roller_rig.rig.recording.recorder import Field, Recorder, RecorderConfig
-from roller_rig.rig.tools.replay import (
-    ReplayLog,
-    load_replay_log,
-    play_frames,
-    recorded_frames,
-    replay,
-)
+from roller_rig.rig.tools.replay import ReplayLog, load_replay_log, replay
 
 REFERENCE = Path(__file__).parent / "data" / "replay" / "reference.mcap"
 CONTROL_TOML = Path(__file__).parents[1] / "config" / "control.toml"
@@ -113,68 +101,6 @@ def test_changed_controller_exits_1(tmp_path: Path, log: ReplayLog,
     assert main(["replay", str(REFERENCE)]) == 1
 
 
-def _frame_log(path: Path, gaps_ms: list[float]) -> list[int]:
-    rec = Recorder(RecorderConfig())
-    rx = rec.register_frame_channel("/can/rx", bus="t", direction="rx")
-    tx = rec.register_frame_channel("/can/tx", bus="t", direction="tx")
-    rec.start(path)
-    t = 1_000_000_000
-    times = []
-    for i, g in enumerate([0.0, *gaps_ms]):
-        t += round(g * 1e6)
-        times.append(t)
-        ch = rx if i % 2 == 0 else tx
-        rec.push_frame(ch, t, 0x100 + i, False, False, False, 2, bytes([i, 255 - i]))
-    rec.stop()
-    return times
-
-
-def test_to_bus_keeps_order_and_timing(tmp_path: Path) -> None:
-    path = tmp_path / "frames.mcap"
-    gaps = [20.0, 5.0, 40.0, 10.0, 30.0, 15.0, 25.0]
-    times = _frame_log(path, gaps)
-    frames = recorded_frames(path)
-    assert [f.t_ns for f in frames] == times
-    channel = f"replay{uuid.uuid4().hex[:8]}"
-    got: list[tuple[float, can.Message]] = []
-    with can.Bus(interface="virtual", channel=channel) as rx, \
-            can.Bus(interface="virtual", channel=channel) as tx:
-        def receive() -> None:
-            while len(got) < len(times):
-                m = rx.recv(2.0)
-                if m is None:
-                    return
-                got.append((time.perf_counter(), m))
-
-        th = threading.Thread(target=receive)
-        th.start()
-        res = play_frames(frames, tx, speed=1.0)
-        th.join(5.0)
-    assert res.frames == len(times)
-    assert [m.arbitration_id for _, m in got] == [0x100 + i for i in range(len(times))]
-    assert [bytes(m.data) for _, m in got] == [bytes([i, 255 - i]) for i in range(len(times))]
-    arrived = np.diff([t for t, _ in got]) * 1e3
-    # inter-frame gaps within 5 ms of the recorded ones (a loaded 2-core machine)
-    assert np.all(np.abs(arrived - np.asarray(gaps)) < 5.0), arrived
-    assert res.span_s == pytest.approx(sum(gaps) * 1e-3)
-
-
-def test_to_bus_cli_speed_and_direction(tmp_path: Path) -> None:
-    path = tmp_path / "frames.mcap"
-    _frame_log(path, [40.0, 40.0, 40.0, 40.0])
-    channel = f"replay{uuid.uuid4().hex[:8]}"
-    with can.Bus(interface="virtual", channel=channel) as rx:
-        t0 = time.perf_counter()
-        assert main(["replay", str(path), "--to-bus", "--interface", "virtual",
-                     "--channel", channel, "--speed", "2", "--direction", "rx"]) == 0
-        wall = time.perf_counter() - t0
-        ids = []
-        while (m := rx.recv(0.2)) is not None:
-            ids.append(m.arbitration_id)
-    assert ids == [0x100, 0x102, 0x104]  # the rx frames only
-    assert 0.035 < wall < 2.0  # 80 ms of log at speed 2 is 40 ms of playback
-
-
 def test_missing_channel_is_named(tmp_path: Path,
                                   capsys: pytest.CaptureFixture[str]) -> None:
     rec = Recorder(RecorderConfig(), resolved_config={"controller": {}})
@@ -189,8 +115,6 @@ def test_missing_channel_is_named(tmp_path: Path,
         load_replay_log(path)
     assert main(["replay", str(path)]) == 2
     assert "error:" in capsys.readouterr().err
-    with pytest.raises(LogFormatError, match="no CAN frame channel"):
-        recorded_frames(path)
 
 
 def test_frf_from_a_log_is_finite(tmp_path: Path) -> None:
@@ -201,12 +125,3 @@ def test_frf_from_a_log_is_finite(tmp_path: Path) -> None:
     mag = np.asarray(doc["magnitude_db"])
     assert mag.size > 10 and np.all(np.isfinite(mag))
     assert np.all(np.isfinite(doc["phase_deg"]))
-
-
-def test_frames_of_the_reference_log_round_trip() -> None:
-    rx = recorded_frames(REFERENCE, "rx")
-    both = recorded_frames(REFERENCE, "both")
-    assert 0 < len(rx) < len(both)
-    assert all(a.t_ns <= b.t_ns for a, b in itertools.pairwise(both))
-    assert {f.direction for f in both} == {"rx", "tx"}
-    assert len(both) == sum(1 for _ in logread.iter_frames(REFERENCE))

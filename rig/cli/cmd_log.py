@@ -244,11 +244,13 @@ def _export_frames(args: argparse.Namespace) -> int:
                     )
             writer.on_message_received(frame_message(fr))
     if backwards:
-        kept = (
-            "python-can's candump writer gives each the time of the latest frame before it"
-            if fmt == "candump"
-            else f"the {name} holds them out of time order"
-        )
+        kept = {
+            "candump": "python-can's candump writer gives each the latest time before it",
+            "asc": "the ASC file holds them out of order (python-can writes one earlier "
+            "than the first frame with its absolute time)",
+            "blf": "the BLF file holds them out of order (python-can gives one earlier "
+            "than the first frame's millisecond that millisecond)",
+        }[fmt]
         _warn(f"{args.log}: {backwards} frame(s) have a log time earlier than a frame "
               f"before them in the file; {kept}")
     return 0

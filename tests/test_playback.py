@@ -166,6 +166,11 @@ def test_cli_plays_one_direction_at_a_speed(tmp_path: Path, channel: str,
     out = capsys.readouterr().out
     assert "playing 3 rx frame(s)" in out and "at speed 2) onto virtual:" in out
     assert "sent 3 frame(s)" in out and "(log span 0.160 s)" in out
+    assert main(["replay", str(path), "--to-bus", "--interface", "virtual",
+                 "--channel", channel, "--speed", "0"]) == 2
+    captured = capsys.readouterr()
+    assert "--speed must be a finite number > 0" in captured.err
+    assert captured.out == ""  # refused before the bus was opened
 
 
 def test_no_frames_to_play(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -102,7 +102,7 @@ def _to_bus(args: argparse.Namespace) -> int:
     from roller_rig.drivers.registry import DEFAULT_BUS_TOML, BusConfig, open_bus
     from roller_rig.rig.config import apply_overrides, from_table, load_toml
     from roller_rig.rig.errors import ConfigError
-    from roller_rig.rig.tools.playback import play_frames, recorded_frames
+    from roller_rig.rig.tools.playback import check_speed, play_frames, recorded_frames
 
     path = args.bus if args.bus is not None else DEFAULT_BUS_TOML
     doc = load_toml(path)
@@ -120,6 +120,7 @@ def _to_bus(args: argparse.Namespace) -> int:
     cfg = from_table(BusConfig, table, f"{path} [bus]")
     if args.mirror:
         cfg = dataclasses.replace(cfg, zenoh=cfg.zenoh.mirrored())
+    check_speed(args.speed)
     frames = recorded_frames(args.log, args.direction)
     stop = threading.Event()
 

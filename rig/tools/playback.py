@@ -84,6 +84,12 @@ class PlayResult:
     max_late_s: float
 
 
+def check_speed(speed: float) -> None:
+    """Raise :class:`ConfigError` unless ``speed`` is a finite number > 0."""
+    if not 0.0 < speed < float("inf"):
+        raise ConfigError(f"--speed must be a finite number > 0, got {speed}")
+
+
 def play_frames(
     frames: Sequence[CanFrameRecord],
     bus: can.BusABC,
@@ -100,8 +106,7 @@ def play_frames(
     :class:`ConfigError` for a ``speed`` that is not a finite number > 0 and
     :class:`OperationError` when the bus refuses a frame.
     """
-    if not 0.0 < speed < float("inf"):
-        raise ConfigError(f"--speed must be a finite number > 0, got {speed}")
+    check_speed(speed)
     if not frames:
         return PlayResult(0, 0.0, 0.0, 0.0)
     t0_ns = frames[0].t_ns

@@ -14,7 +14,8 @@ Fault injection: :meth:`sender` gives a frame's :class:`drivers.e2e.E2ESender`, 
 :meth:`send_error_frame` puts an error frame on the bus (transports that carry them:
 zenoh, virtual). Dropping a frame is not calling its ``send_*``.
 
-Recording: :attr:`PlantCanInterface.frame_tap` sees every raw frame in and out, as
+Recording: :attr:`PlantCanInterface.frame_tap` (:data:`drivers.can_interface.FrameTap`)
+sees every raw frame in and out, injected error frames included, as
 :class:`drivers.can_rig.RigCanInterface`'s does for the daemon.
 
 Nothing here raises, logs or blocks once active; failures are counted on :attr:`link`.
@@ -23,17 +24,15 @@ Nothing here raises, logs or blocks once active; failures are counted on :attr:`
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import cast
 
-import can
-
-from roller_rig.drivers.can_link import BusFactory, CanLink
+from roller_rig.drivers.can_interface import CanInterface
+from roller_rig.drivers.can_link import BusFactory
 from roller_rig.drivers.can_rig import RX_FRAMES as RIG_RX_FRAMES
 from roller_rig.drivers.can_rig import TX_FRAMES as RIG_TX_FRAMES
-from roller_rig.drivers.can_rig import WHEELS, FrameTap, _TapBus
+from roller_rig.drivers.can_rig import WHEELS
 from roller_rig.drivers.codec import Codec, FrameCodec, SignalRangeError
 from roller_rig.drivers.e2e import E2ESender
-from roller_rig.drivers.interface import HardwareInterface, LifecycleState, ReturnType
+from roller_rig.drivers.interface import LifecycleState, ReturnType
 from roller_rig.drivers.registry import BusConfig
 from roller_rig.rig.signals import LaserMeasurement
 
@@ -75,15 +74,16 @@ def _clamp(frame: FrameCodec, values: list[float]) -> None:
             values[k] = s.maximum
 
 
-class PlantCanInterface(HardwareInterface[PlantOutputs]):
-    """Plant side of the rig's bus. See the module docstring for the calling pattern."""
+class PlantCanInterface(CanInterface[PlantOutputs]):
+    """Plant side of the rig's bus. See the module docstring for the calling pattern.
+
+    cfg, codec, bus_factory: as for :class:`drivers.can_interface.CanInterface`.
+    """
 
     def __init__(
         self, cfg: BusConfig, codec: Codec | None = None, bus_factory: BusFactory | None = None
     ) -> None:
-        super().__init__()
-        self.codec = codec if codec is not None else Codec.from_file(cfg.dbc_path)
-        self.link = CanLink(cfg, self.codec, RX_FRAMES, TX_FRAMES, bus_factory)
+        super().__init__(cfg, codec, RX_FRAMES, TX_FRAMES, bus_factory)
         c = self.codec
         self._torque_codec = c.frame("TORQUE_CMD")
         self._hb_codec = c.frame("CTRL_HEARTBEAT")
@@ -95,12 +95,6 @@ class PlantCanInterface(HardwareInterface[PlantOutputs]):
             f.name: [0.0] * len(f.payload_signals) for f in self.link.tx_frames
         }
         self._frames = {f.name: f for f in self.link.tx_frames}
-        self._receivers = tuple(self.link.receivers.values())
-        self.frame_tap: FrameTap | None = None
-        """Optional observer of every raw frame in and out (:data:`drivers.can_rig.FrameTap`:
-        received frames before their E2E check, error frames included; sent frames,
-        injected error frames included), e.g. for recording; set it before
-        :meth:`configure`. None (the default) costs nothing."""
         self._reset_data(0.0)
 
     def _reset_data(self, t: float) -> None:
@@ -109,33 +103,18 @@ class PlantCanInterface(HardwareInterface[PlantOutputs]):
         self.torque_t: float | None = None
         """Loop time of the newest valid torque frame [s] (None: none yet)."""
         self.ctrl_state = -1
-        """Controller safety state from its heartbeat (-1: none yet)."""
+        """Controller state from its heartbeat (a :class:`drivers.can_rig.CtrlState` value;
+        -1: none yet)."""
         self.ctrl_overruns = 0
         self.heartbeat_t: float | None = None
         """Loop time of the newest valid controller heartbeat [s]."""
         self.torque_frames = 0
         """Valid torque frames received since activation."""
-        self._t = t
         for name in self._next:
             self._next[name] = t
 
-    # -- lifecycle -----------------------------------------------------------------------
-
-    def on_configure(self) -> None:
-        self.link.open()
-        if self.frame_tap is not None and self.link.bus is not None:
-            self.link.bus = cast(can.BusABC, _TapBus(self.link.bus, self.frame_tap))
-
-    def on_activate(self, t: float) -> None:
-        self._reset_data(t)
-        self.link.reset(t)
-        self.link.reset_counters()
-
     def on_deactivate(self, t: float) -> None:
         """Nothing to make safe on the plant side."""
-
-    def on_cleanup(self) -> None:
-        self.link.close()
 
     # -- receive -------------------------------------------------------------------------
 
@@ -159,11 +138,7 @@ class PlantCanInterface(HardwareInterface[PlantOutputs]):
         """Take in torque frames and heartbeats at loop time ``t`` [s]."""
         if self._lifecycle is not LifecycleState.ACTIVE:
             return ReturnType.ERROR
-        self._t = t
-        ok = self.link.drain(t, self._on_frame)
-        for r in self._receivers:
-            r.stale(t)
-        return ReturnType.OK if ok else ReturnType.ERROR
+        return ReturnType.OK if self._drain(t) else ReturnType.ERROR
 
     poll = read
 

@@ -13,19 +13,15 @@ zero torque and ``write`` returns ERROR.
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass
 from enum import IntEnum
-from typing import Any, cast
 
-import can
-
-from roller_rig.drivers.can_link import BusFactory, CanLink
+from roller_rig.drivers.can_interface import CanInterface
+from roller_rig.drivers.can_link import BusFactory
 from roller_rig.drivers.codec import Codec, SignalRangeError
 from roller_rig.drivers.e2e import E2ECounts
-from roller_rig.drivers.interface import HardwareInterface, LifecycleState, ReturnType
+from roller_rig.drivers.interface import LifecycleState, ReturnType
 from roller_rig.drivers.registry import BusConfig
-from roller_rig.rig.daemon.safety import State
 from roller_rig.rig.signals import LaserMeasurement, TorqueCommand
 
 WHEELS = ("fr", "fl", "rr", "rl")
@@ -43,40 +39,17 @@ RX_FRAMES = (
 )
 TX_FRAMES = ("TORQUE_CMD", "CTRL_HEARTBEAT")
 
-FrameTap = Callable[[can.Message, bool], None]
-"""Observer of the raw frames: ``tap(msg, sent)``; ``sent`` is False for a frame read
-from the bus (before its E2E check, error frames included), True for a frame sent.
-Called on the thread that calls read/write; it must not block, raise or keep ``msg``
-(the transmit messages are reused)."""
 
+class CtrlState(IntEnum):
+    """Controller state, as the DBC value table of CTRL_HEARTBEAT.ctrl_state (the
+    daemon sends its safety state here)."""
 
-class _TapBus:
-    """A bus wrapper that shows every received and successfully sent frame to a tap."""
-
-    def __init__(self, bus: can.BusABC, tap: FrameTap) -> None:
-        self._bus = bus
-        self._tap = tap
-
-    def recv(self, timeout: float | None = None) -> can.Message | None:
-        msg = self._bus.recv(timeout)
-        if msg is not None:
-            self._tap(msg, False)
-        return msg
-
-    def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        self._bus.send(msg, timeout)
-        self._tap(msg, True)
-
-    def shutdown(self) -> None:
-        self._bus.shutdown()
-
-    def __getattr__(self, name: str) -> Any:
-        return getattr(self._bus, name)
-
-
-CtrlState = State
-"""Controller safety state in CTRL_HEARTBEAT.ctrl_state: the safety machine's states,
-whose values are the DBC's value table (tests/test_can_rig.py checks both agree)."""
+    DISABLED = 0
+    READY = 1
+    RUNNING = 2
+    QUICKSTOP = 3
+    FAULT = 4
+    ESTOP = 5
 
 
 class ConverterState(IntEnum):
@@ -174,21 +147,23 @@ class RigHealth:
     converter_state: tuple[int, int, int, int]
 
 
-class RigCanInterface(HardwareInterface[TorqueCommand]):
+_LASER_OK = float(LaserState.OK)
+
+
+class RigCanInterface(CanInterface[TorqueCommand]):
     """Controller side: ``read`` takes in laser, motor, roller and plant frames; ``write``
     sends the torque command (and the heartbeat when due).
 
     cfg: the ``[bus]`` configuration; codec: the compiled DBC (default: from
     ``cfg.dbc_path``); bus_factory: builds the bus from the receive filters instead of
-    :func:`drivers.registry.open_bus` (tests).
+    :func:`drivers.registry.open_bus` (tests). :attr:`frame_tap` (see
+    :class:`drivers.can_interface.CanInterface`) sees every raw frame in and out.
     """
 
     def __init__(
         self, cfg: BusConfig, codec: Codec | None = None, bus_factory: BusFactory | None = None
     ) -> None:
-        super().__init__()
-        self.codec = codec if codec is not None else Codec.from_file(cfg.dbc_path)
-        self.link = CanLink(cfg, self.codec, RX_FRAMES, TX_FRAMES, bus_factory)
+        super().__init__(cfg, codec, RX_FRAMES, TX_FRAMES, bus_factory)
         c = self.codec
         self._id_laser_f = c.frame("LASER_F").frame_id
         self._id_laser_r = c.frame("LASER_R").frame_id
@@ -211,17 +186,13 @@ class RigCanInterface(HardwareInterface[TorqueCommand]):
         hb_period = c.frame("CTRL_HEARTBEAT").cycle_time
         self.heartbeat_period = hb_period if hb_period is not None else 0.01
         """CTRL_HEARTBEAT period [s] (DBC GenMsgCycleTime)."""
-        self._receivers = tuple(self.link.receivers.values())
         self._motor_receivers = tuple(self.link.receivers[fid] for fid in self._id_motor)
         self._tau_values = [0.0, 0.0, 0.0, 0.0]
         self._hb_values = [0.0, 0.0]
         self.ctrl_state = CtrlState.DISABLED
-        """The safety state sent in the heartbeat; set by the safety logic."""
+        """The controller state sent in the heartbeat; set by the safety logic."""
         self.ctrl_overruns = 0
         """Loop overruns sent in the heartbeat (saturates at 65535); set by the loop."""
-        self.frame_tap: FrameTap | None = None
-        """Optional observer of every raw frame in and out (:data:`FrameTap`), e.g. for
-        recording; set it before :meth:`configure`. None (the default) costs nothing."""
         self._reset_data(0.0)
 
     def _reset_data(self, t: float) -> None:
@@ -248,19 +219,8 @@ class RigCanInterface(HardwareInterface[TorqueCommand]):
         self.cmd_invalid = 0
         self._next_hb = t
         self._new_laser = False
-        self._t = t
 
     # -- lifecycle -----------------------------------------------------------------------
-
-    def on_configure(self) -> None:
-        self.link.open()
-        if self.frame_tap is not None and self.link.bus is not None:
-            self.link.bus = cast(can.BusABC, _TapBus(self.link.bus, self.frame_tap))
-
-    def on_activate(self, t: float) -> None:
-        self._reset_data(t)
-        self.link.reset(t)
-        self.link.reset_counters()
 
     def on_deactivate(self, t: float) -> None:
         """Send zero torque and a DISABLED heartbeat."""
@@ -268,22 +228,19 @@ class RigCanInterface(HardwareInterface[TorqueCommand]):
         self._send_torque(0.0, 0.0)
         self._send_heartbeat()
 
-    def on_cleanup(self) -> None:
-        self.link.close()
-
     # -- cyclic --------------------------------------------------------------------------
 
     def _on_frame(self, frame_id: int, data: bytearray) -> None:
         if frame_id == self._id_laser_f:
             _, _, state, y, psi = self._laser_codec_f.decode(data)
-            if state == 0.0:
+            if state == _LASER_OK:
                 self._y_f, self._psi_f = y, psi
                 self._have_f = True
                 self.laser_cycles_f = 0
                 self._new_laser = True
         elif frame_id == self._id_laser_r:
             _, _, state, y, psi = self._laser_codec_r.decode(data)
-            if state == 0.0:
+            if state == _LASER_OK:
                 self._y_r, self._psi_r = y, psi
                 self._have_r = True
                 self.laser_cycles_r = 0
@@ -312,13 +269,10 @@ class RigCanInterface(HardwareInterface[TorqueCommand]):
         """
         if self._lifecycle is not LifecycleState.ACTIVE:
             return ReturnType.ERROR
-        self._t = t
         self.laser_cycles_f += 1
         self.laser_cycles_r += 1
         self._new_laser = False
-        ok = self.link.drain(t, self._on_frame)
-        for r in self._receivers:
-            r.stale(t)  # counts timeout episodes as they happen
+        ok = self._drain(t)
         if self._new_laser and self._have_f and self._have_r:
             self.laser = LaserMeasurement(self._y_f, self._psi_f, self._y_r, self._psi_r)
         if not ok or self.link.bus_off:

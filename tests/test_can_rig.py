@@ -7,6 +7,7 @@ import math
 import time
 import uuid
 from collections.abc import Iterator
+from enum import IntEnum
 from pathlib import Path
 from typing import Any
 
@@ -15,7 +16,16 @@ import pytest
 
 from roller_rig.drivers.can_link import CAN_ERR_BUSOFF, error_frame
 from roller_rig.drivers.can_plant import PlantCanInterface, PlantOutputs
-from roller_rig.drivers.can_rig import RX_FRAMES, CtrlState, RigCanInterface
+from roller_rig.drivers.can_rig import (
+    RX_FRAMES,
+    WHEELS,
+    ConverterState,
+    CtrlState,
+    LaserState,
+    PlantState,
+    RigCanInterface,
+    RollerState,
+)
 from roller_rig.drivers.codec import Codec
 from roller_rig.drivers.interface import LifecycleState, ReturnType
 from roller_rig.drivers.registry import BusConfig
@@ -298,10 +308,25 @@ def test_deactivate_sends_zero_torque(pair: Any) -> None:
     assert plant.ctrl_state == CtrlState.DISABLED
 
 
-def test_state_enums_match_the_dbc() -> None:
-    choices = dict(CODEC.frame("CTRL_HEARTBEAT").signals[2].choices)
-    assert choices == {s.value: s.name for s in CtrlState}
-    assert CAN_ERR_BUSOFF == 0x40
+@pytest.mark.parametrize(
+    ("frame", "signal", "enum"),
+    [
+        ("CTRL_HEARTBEAT", "ctrl_state", CtrlState),
+        ("LASER_F", "laser_state_f", LaserState),
+        ("LASER_R", "laser_state_r", LaserState),
+        *(("MOTOR_" + w.upper(), "conv_state_" + w, ConverterState) for w in WHEELS),
+        ("ROLLER", "roller_state", RollerState),
+        ("PLANT_STATUS", "plant_state", PlantState),
+    ],
+)
+def test_state_enums_match_the_dbc(frame: str, signal: str, enum: type[IntEnum]) -> None:
+    f = CODEC.frame(frame)
+    choices = dict(f.signals[f.index(signal)].choices)
+    assert choices == {s.value: s.name for s in enum}
+
+
+def test_bus_off_error_class_is_the_kernels() -> None:
+    assert CAN_ERR_BUSOFF == 0x40  # linux/can/error.h
 
 
 VCAN = Path("/sys/class/net/vcan0")

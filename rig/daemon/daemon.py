@@ -55,6 +55,7 @@ from roller_rig.drivers.codec import Codec
 from roller_rig.drivers.registry import BusConfig
 from roller_rig.drivers.zenoh_session import ZenohSessionConfig
 from roller_rig.rig.config import CONFIG_DIR, apply_overrides, bounded, from_table, load_toml
+from roller_rig.rig.daemon.health import converter_fault, heartbeat_state
 from roller_rig.rig.daemon.safety import (
     RecentCount,
     Request,
@@ -398,7 +399,7 @@ class DaemonCycle:
         """Newest laser frame read -> torque frame sent, in the last cycle [ns] (-1: no
         laser frame that cycle)."""
 
-    # The frame tap (drivers/can_rig.py FrameTap): called inside iface.read/write.
+    # The frame tap (drivers/can_interface.py FrameTap): called inside iface.read/write.
     def on_frame(self, msg: can.Message, sent: bool) -> None:
         """Record a raw frame (loop thread, inside read/write)."""
         arb = msg.arbitration_id
@@ -504,7 +505,7 @@ class DaemonCycle:
             iface.link.bus_off,
             int((t - iface.plant_t) * inv + 1e-6),
             int((t - motor_t) * inv + 1e-6),
-            4 in iface.conv_state,
+            converter_fault(iface.conv_state),
             stats.window_overruns,
             self.frozen_f,
             self.frozen_r,
@@ -642,7 +643,7 @@ class DaemonCycle:
         iface = self.iface
         out = self.safety_out
         state = out.state if out is not None else State.DISABLED
-        iface.set_heartbeat(state, self.stats.overruns_total)
+        iface.set_heartbeat(heartbeat_state(state), self.stats.overruns_total)
         iface.write(t, dt, self.command)
         rx = self.laser_rx_ns
         self.latency_ns = self.torque_tx_ns - rx if rx else -1

@@ -634,7 +634,7 @@ class PlantSimulator:
         )
         self._ch_faults = rec.register_fault_channel(TOPIC_FAULTS)
 
-    # The frame tap (drivers/can_rig.py FrameTap): called inside iface.read/write.
+    # The frame tap (drivers/can_interface.py FrameTap): called inside iface.read/write.
     def _on_frame(self, msg: can.Message, sent: bool) -> None:
         self.recorder.push_frame(
             self._ch_can_tx if sent else self._ch_can_rx,

@@ -1,0 +1,51 @@
+"""Between the rig driver's terms and the safety machine's (docs/safety.md).
+
+The driver (:mod:`drivers.can_rig`) reports what the bus carries in the protocol's own
+enums and knows nothing of the safety machine; the daemon translates here, once a
+cycle, in both directions:
+
+* :func:`converter_fault`: the converters' :class:`drivers.can_rig.ConverterState`
+  values to the safety input ``SafetyInputs.converter_fault``;
+* :func:`heartbeat_state`: the safety machine's :class:`rig.daemon.safety.State` to the
+  :class:`drivers.can_rig.CtrlState` the controller heartbeat carries.
+
+Both are plain lookups, cheap enough for the hot path.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from types import MappingProxyType
+
+from roller_rig.drivers.can_rig import ConverterState, CtrlState
+from roller_rig.rig.daemon.safety import State
+
+_CONVERTER_FAULT = int(ConverterState.FAULT)
+
+HEARTBEAT_STATE = MappingProxyType(
+    {
+        State.DISABLED: CtrlState.DISABLED,
+        State.READY: CtrlState.READY,
+        State.RUNNING: CtrlState.RUNNING,
+        State.QUICKSTOP: CtrlState.QUICKSTOP,
+        State.FAULT: CtrlState.FAULT,
+        State.ESTOP: CtrlState.ESTOP,
+    }
+)
+"""Safety state -> the controller state sent in CTRL_HEARTBEAT.ctrl_state."""
+
+
+def converter_fault(conv_state: Sequence[int]) -> bool:
+    """True when any converter reports FAULT: the safety input ``converter_fault``.
+
+    conv_state: the newest converter state per wheel (``RigCanInterface.conv_state``,
+    :class:`drivers.can_rig.ConverterState` values, -1 before the first frame). Only
+    FAULT counts (docs/safety.md): DISABLED, READY, ENABLED and CMD_TIMEOUT do not, nor
+    does -1 (a converter that never reported trips the converter heartbeat watchdog).
+    """
+    return _CONVERTER_FAULT in conv_state
+
+
+def heartbeat_state(state: State) -> CtrlState:
+    """The heartbeat's controller state for the safety machine's ``state``."""
+    return HEARTBEAT_STATE[state]

@@ -1,6 +1,6 @@
 """Benchmark of the hot-path codec: encode + E2E protect, and E2E check + decode.
 
-Targets (issue 4): about 2 us per frame for encode + CRC, about 1 us for decode + check.
+Targets: about 2 us per frame for encode + CRC, about 1 us for decode + check.
 Prints medians over repeated batches (per frame, in microseconds, the cost of an empty
 call subtracted), with cantools for comparison.
 

@@ -1,7 +1,7 @@
 """Benchmark: one track-guidance controller step for both bridges (control.cascade.step).
 
-Target: far below the 30 us control-step budget (issue 5); the controller alone should
-take well under 10 us. Reports the median (and p90) over repeated batches, per step.
+Target: far below the 30 us budget of one control step (BENCHMARKS.md); the controller
+alone should take well under 10 us. Reports the median (and p90) over repeated batches, per step.
 
     .venv/bin/python bench/bench_controller.py [--batches 50] [--per-batch 2000]
 """

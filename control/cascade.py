@@ -208,40 +208,6 @@ RESET_BRIDGE = BridgeState(0.0, 0.0, 0.0, False, False)
 """The state of a bridge controller after a reset: disabled, nothing measured yet."""
 
 
-# The hot path builds its frozen results without their dataclass __init__, which sets
-# each field through object.__setattr__ (about 0.65 us for a BridgeState; the seven
-# result objects were most of the 6 us of a step): it fills a plain builder object with
-# the same slots (a specialised attribute store each) and then assigns the frozen class
-# to it, which CPython allows between classes of identical layout (and checks: a layout
-# mismatch raises TypeError). The result is an ordinary instance of the frozen class,
-# equal to and indistinguishable from one built by its constructor.
-# tests/test_cascade_exact.py holds the outputs to the constructor-built implementation
-# bit for bit.
-class _StateBuilder:
-    __slots__ = BridgeState.__slots__
-    integrator: float
-    psi_prev: float
-    derivative: float
-    enabled: bool
-    primed: bool
-
-
-class _OutputBuilder:
-    __slots__ = BridgeOutput.__slots__
-    tau: float
-    saturated: bool
-    ref_limited: bool
-    e_y: float
-    psi_ref: float
-    e_psi: float
-    integrator: float
-    derivative: float
-    valid: bool
-
-
-_new = object.__new__
-
-
 def step_bridge(
     p: ControllerParams,
     s: BridgeState,
@@ -259,20 +225,12 @@ def step_bridge(
     enabled: false gives exactly zero torque while the state tracks (bumpless).
     Returns the state for the next sample and this sample's output.
     """
-    ns = _new(_StateBuilder)
-    o = _new(_OutputBuilder)
     check = y + psi + y_ref + torque_limit
     if check - check != 0.0:  # a NaN or an infinity among the inputs
-        ns.integrator = o.integrator = s.integrator
-        ns.psi_prev = s.psi_prev
-        ns.derivative = o.derivative = s.derivative
-        ns.enabled = False
-        ns.primed = s.primed
-        o.tau = o.e_y = o.psi_ref = o.e_psi = 0.0
-        o.saturated = o.ref_limited = o.valid = False
-        ns.__class__ = BridgeState  # type: ignore[assignment]
-        o.__class__ = BridgeOutput  # type: ignore[assignment]
-        return ns, o  # type: ignore[return-value]
+        return (
+            BridgeState(s.integrator, s.psi_prev, s.derivative, False, s.primed),
+            BridgeOutput(0.0, False, False, 0.0, 0.0, 0.0, s.integrator, s.derivative, False),
+        )
     # Derivative on the measurement, first-order low-pass (backward Euler).
     d = p.filter_a * s.derivative + p.filter_b * (psi - s.psi_prev) if s.primed else 0.0
     e_y = y_ref - y
@@ -285,17 +243,10 @@ def step_bridge(
         elif integ < -ref_max:
             integ = -ref_max
         if not enabled:
-            ns.integrator = o.integrator = integ
-            ns.psi_prev = psi
-            ns.derivative = o.derivative = d
-            ns.enabled = False
-            ns.primed = o.valid = True
-            o.tau = o.psi_ref = o.e_psi = 0.0
-            o.saturated = o.ref_limited = False
-            o.e_y = e_y
-            ns.__class__ = BridgeState  # type: ignore[assignment]
-            o.__class__ = BridgeOutput  # type: ignore[assignment]
-            return ns, o  # type: ignore[return-value]
+            return (
+                BridgeState(integ, psi, d, False, True),
+                BridgeOutput(0.0, False, False, e_y, 0.0, 0.0, integ, d, True),
+            )
     else:
         integ = s.integrator
 
@@ -344,20 +295,10 @@ def step_bridge(
     else:
         integ_next = integ + p.ki_ts * e_y
 
-    ns.integrator = integ_next
-    ns.psi_prev = psi
-    ns.derivative = o.derivative = d
-    ns.enabled = ns.primed = o.valid = True
-    o.tau = tau
-    o.saturated = tau_dir != 0
-    o.ref_limited = ref_dir != 0
-    o.e_y = e_y
-    o.psi_ref = psi_ref
-    o.e_psi = e_psi
-    o.integrator = integ
-    ns.__class__ = BridgeState  # type: ignore[assignment]
-    o.__class__ = BridgeOutput  # type: ignore[assignment]
-    return ns, o  # type: ignore[return-value]
+    return (
+        BridgeState(integ_next, psi, d, True, True),
+        BridgeOutput(tau, tau_dir != 0, ref_dir != 0, e_y, psi_ref, e_psi, integ, d, True),
+    )
 
 
 @dataclass(frozen=True, slots=True)
@@ -372,25 +313,6 @@ class CascadeState:
 class CascadeOutput:
     """One sample's result for the rig: the torque command and each bridge's internals."""
 
-    command: TorqueCommand
-    front: BridgeOutput
-    rear: BridgeOutput
-
-
-class _CascadeStateBuilder:
-    __slots__ = CascadeState.__slots__
-    front: BridgeState
-    rear: BridgeState
-
-
-class _CommandBuilder:
-    __slots__ = TorqueCommand.__slots__
-    tau_f: float
-    tau_r: float
-
-
-class _CascadeOutputBuilder:
-    __slots__ = CascadeOutput.__slots__
     command: TorqueCommand
     front: BridgeOutput
     rear: BridgeOutput
@@ -426,17 +348,4 @@ def step(
     sr, orr = step_bridge(
         p, s.rear, measurement.y_r, measurement.psi_r, reference.y_ref_r, torque_limit, enabled
     )
-    ns = _new(_CascadeStateBuilder)
-    ns.front = sf
-    ns.rear = sr
-    cmd = _new(_CommandBuilder)
-    cmd.tau_f = of.tau
-    cmd.tau_r = orr.tau
-    o = _new(_CascadeOutputBuilder)
-    o.command = cmd  # type: ignore[assignment]
-    o.front = of
-    o.rear = orr
-    ns.__class__ = CascadeState  # type: ignore[assignment]
-    cmd.__class__ = TorqueCommand  # type: ignore[assignment]
-    o.__class__ = CascadeOutput  # type: ignore[assignment]
-    return ns, o  # type: ignore[return-value]
+    return CascadeState(sf, sr), CascadeOutput(TorqueCommand(of.tau, orr.tau), of, orr)

@@ -14,6 +14,7 @@ from hypothesis import strategies as st
 from roller_rig.control.cascade import (
     RESET_BRIDGE,
     RESET_STATE,
+    BridgeOutput,
     BridgeState,
     CascadeOutput,
     CascadeState,
@@ -24,7 +25,7 @@ from roller_rig.control.cascade import (
 )
 from roller_rig.control.design import discretise_zoh, linear_plant
 from roller_rig.rig.errors import ConfigError
-from roller_rig.rig.signals import LaserMeasurement, LateralReference
+from roller_rig.rig.signals import LaserMeasurement, LateralReference, TorqueCommand
 
 P = ControllerParams(Kp_y=8.0, Ki_y=30.0, Kp_psi=400.0, Kd_psi=2.0, T_f=0.002,
                      psi_ref_max=0.01, tau_max=1.5, f_s=1000.0)
@@ -228,6 +229,100 @@ def test_positive_torque_turns_bridge_and_moves_it_to_positive_y(v_R: float) -> 
         y.append(x[0])
     assert psi[0] > 0 and x[6] != 0.0 and max(psi) > 0
     assert y[-1] > 0 and y[-1] > abs(x[1])  # the front bridge moved, the rear far less
+
+
+# --- golden values ----------------------------------------------------------------------
+
+G = ControllerParams(Kp_y=10.0, Ki_y=100.0, Kp_psi=1000.0, Kd_psi=10.0, T_f=0.001,
+                     psi_ref_max=0.05, tau_max=20.0, f_s=1000.0)
+"""Round gains for hand-computed samples: Ts = 1 ms, filter a = 0.5, b = 500 1/s,
+Ki_y Ts = 0.1 rad/m, Kd_psi/Kp_psi = 0.01 s."""
+NAN = math.nan
+BridgeCase = tuple[BridgeState, tuple[float, float, float, float, bool], BridgeState,
+                   BridgeOutput]
+GOLDEN: dict[str, BridgeCase] = {
+    # d = 500 (0.001 - 0) = 0.5; psi_ref = 10 0.002 + 0.001; tau = 1000 0.020 - 10 0.5
+    "unsaturated PI-PD, integrates": (
+        BridgeState(0.001, 0.0, 0.0, True, True), (0.0, 0.001, 0.002, 20.0, True),
+        BridgeState(0.0012, 0.001, 0.5, True, True),
+        BridgeOutput(15.0, False, False, 0.002, 0.021, 0.020, 0.001, 0.5, True)),
+    "torque at the safety limit, integrator held": (
+        BridgeState(0.001, 0.0, 0.0, True, True), (0.0, 0.001, 0.002, 6.0, True),
+        BridgeState(0.001, 0.001, 0.5, True, True),
+        BridgeOutput(6.0, True, False, 0.002, 0.021, 0.020, 0.001, 0.5, True)),
+    "negative limit gives zero torque": (
+        BridgeState(0.001, 0.0, 0.0, True, True), (0.0, 0.001, 0.002, -1.0, True),
+        BridgeState(0.001, 0.001, 0.5, True, True),
+        BridgeOutput(0.0, True, False, 0.002, 0.021, 0.020, 0.001, 0.5, True)),
+    # 10 0.002 + 0.04 = 0.06 > 0.05; tau = 1000 (0.05 - 0.04) = 10
+    "yaw reference at its limit, integrator held": (
+        BridgeState(0.04, 0.04, 0.0, True, True), (0.0, 0.04, 0.002, 20.0, True),
+        BridgeState(0.04, 0.04, 0.0, True, True),
+        BridgeOutput(10.0, False, True, 0.002, 0.05, 0.01, 0.04, 0.0, True)),
+    "negative error, both saturated low": (
+        BridgeState(0.0, 0.0, 0.0, True, True), (0.004, 0.0, 0.0, 20.0, True),
+        BridgeState(0.0, 0.0, 0.0, True, True),
+        BridgeOutput(-20.0, True, False, -0.004, -0.04, -0.04, 0.0, 0.0, True)),
+    # d = 500 0.002 = 1; I = 0.002 + 0.01 1 - 10 (-0.001) = 0.022
+    "disabled: zero torque, integrator tracks": (
+        BridgeState(0.0, 0.0, 0.0, False, True), (0.001, 0.002, 0.0, 20.0, False),
+        BridgeState(0.022, 0.002, 1.0, False, True),
+        BridgeOutput(0.0, False, False, -0.001, 0.0, 0.0, 0.022, 1.0, True)),
+    # psi_ref = -0.01 + 0.022 = 0.012; tau = 1000 0.010 - 10 1 = 0; I = 0.022 - 0.0001
+    "first enabled sample is bumpless": (
+        BridgeState(0.0, 0.0, 0.0, False, True), (0.001, 0.002, 0.0, 20.0, True),
+        BridgeState(0.0219, 0.002, 1.0, True, True),
+        BridgeOutput(0.0, False, False, -0.001, 0.012, 0.010, 0.022, 1.0, True)),
+    "not primed: the derivative starts at zero": (
+        BridgeState(0.0, 0.0, 0.0, False, False), (0.0, 0.003, 0.0, 20.0, True),
+        BridgeState(0.003, 0.003, 0.0, True, True),
+        BridgeOutput(0.0, False, False, 0.0, 0.003, 0.0, 0.003, 0.0, True)),
+    "non-finite input: zero torque, state held, disabled": (
+        BridgeState(0.001, 0.0005, 0.25, True, True), (NAN, 0.001, 0.002, 20.0, True),
+        BridgeState(0.001, 0.0005, 0.25, False, True),
+        BridgeOutput(0.0, False, False, 0.0, 0.0, 0.0, 0.001, 0.25, False)),
+}
+
+
+def _assert_fields(got: object, want: object) -> None:
+    assert type(got) is type(want)
+    for f in dataclasses.fields(got):  # type: ignore[arg-type]
+        g, w = getattr(got, f.name), getattr(want, f.name)
+        if isinstance(w, bool):
+            assert g is w, f.name
+        else:
+            # abs: the bumpless sample's torque is a cancellation, zero up to rounding
+            assert g == pytest.approx(w, rel=1e-12, abs=1e-12), f.name
+
+
+@pytest.mark.parametrize("case", list(GOLDEN))
+def test_step_bridge_golden_values(case: str) -> None:
+    """Samples computed by hand from the difference equations of control/cascade.py."""
+    s, (y, psi, y_ref, limit, enabled), want_state, want_out = GOLDEN[case]
+    got_state, got_out = step_bridge(G, s, y, psi, y_ref, limit, enabled)
+    _assert_fields(got_state, want_state)
+    _assert_fields(got_out, want_out)
+
+
+def test_without_anti_windup_the_integrator_winds_up_at_the_limit() -> None:
+    s, o = step_bridge(G.replace(anti_windup=False), BridgeState(0.001, 0.0, 0.0, True, True),
+                       0.0, 0.001, 0.002, 6.0, True)
+    assert o.tau == 6.0 and o.saturated
+    assert s.integrator == pytest.approx(0.0012, rel=1e-12)
+
+
+def test_step_golden_values_both_bridges() -> None:
+    front, (y_f, psi_f, ref_f, limit, enabled), want_f, out_f = GOLDEN[
+        "unsaturated PI-PD, integrates"]
+    rear, (y_r, psi_r, ref_r, _, _), want_r, out_r = GOLDEN["negative error, both saturated low"]
+    s, out = step(G, CascadeState(front, rear), LaserMeasurement(y_f, psi_f, y_r, psi_r),
+                  LateralReference(ref_f, ref_r), limit, enabled)
+    for got, want in ((s.front, want_f), (s.rear, want_r), (out.front, out_f),
+                      (out.rear, out_r)):
+        _assert_fields(got, want)
+    assert type(out.command) is TorqueCommand
+    assert out.command == TorqueCommand(out.front.tau, out.rear.tau)
+    assert out.command.tau_f == pytest.approx(15.0, rel=1e-12) and out.command.tau_r == -20.0
 
 
 # --- determinism, reset, invalid input --------------------------------------------------

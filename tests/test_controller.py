@@ -240,20 +240,26 @@ Ki_y Ts = 0.1 rad/m, Kd_psi/Kp_psi = 0.01 s."""
 NAN = math.nan
 BridgeCase = tuple[BridgeState, tuple[float, float, float, float, bool], BridgeState,
                    BridgeOutput]
+# From ENGAGED with y = 0, psi = 1 mrad, y_ref = 2 mm: d = 500 (0.001 - 0) = 0.5,
+# psi_ref = 10 0.002 + 0.001 = 0.021, unsaturated tau = 1000 0.020 - 10 0.5 = 15.
+ENGAGED = BridgeState(0.001, 0.0, 0.0, True, True)
+ENGAGED_IN = (0.0, 0.001, 0.002)
+ENGAGED_HELD = BridgeState(0.001, 0.001, 0.5, True, True)
+"""ENGAGED's next state with the integrator held (a saturated torque)."""
+
+
+def _engaged_out(tau: float, saturated: bool) -> BridgeOutput:
+    return BridgeOutput(tau, saturated, False, 0.002, 0.021, 0.020, 0.001, 0.5, True)
+
+
 GOLDEN: dict[str, BridgeCase] = {
-    # d = 500 (0.001 - 0) = 0.5; psi_ref = 10 0.002 + 0.001; tau = 1000 0.020 - 10 0.5
     "unsaturated PI-PD, integrates": (
-        BridgeState(0.001, 0.0, 0.0, True, True), (0.0, 0.001, 0.002, 20.0, True),
-        BridgeState(0.0012, 0.001, 0.5, True, True),
-        BridgeOutput(15.0, False, False, 0.002, 0.021, 0.020, 0.001, 0.5, True)),
+        ENGAGED, (*ENGAGED_IN, 20.0, True),
+        BridgeState(0.0012, 0.001, 0.5, True, True), _engaged_out(15.0, False)),
     "torque at the safety limit, integrator held": (
-        BridgeState(0.001, 0.0, 0.0, True, True), (0.0, 0.001, 0.002, 6.0, True),
-        BridgeState(0.001, 0.001, 0.5, True, True),
-        BridgeOutput(6.0, True, False, 0.002, 0.021, 0.020, 0.001, 0.5, True)),
+        ENGAGED, (*ENGAGED_IN, 6.0, True), ENGAGED_HELD, _engaged_out(6.0, True)),
     "negative limit gives zero torque": (
-        BridgeState(0.001, 0.0, 0.0, True, True), (0.0, 0.001, 0.002, -1.0, True),
-        BridgeState(0.001, 0.001, 0.5, True, True),
-        BridgeOutput(0.0, True, False, 0.002, 0.021, 0.020, 0.001, 0.5, True)),
+        ENGAGED, (*ENGAGED_IN, -1.0, True), ENGAGED_HELD, _engaged_out(0.0, True)),
     # 10 0.002 + 0.04 = 0.06 > 0.05; tau = 1000 (0.05 - 0.04) = 10
     "yaw reference at its limit, integrator held": (
         BridgeState(0.04, 0.04, 0.0, True, True), (0.0, 0.04, 0.002, 20.0, True),
@@ -305,8 +311,7 @@ def test_step_bridge_golden_values(case: str) -> None:
 
 
 def test_without_anti_windup_the_integrator_winds_up_at_the_limit() -> None:
-    s, o = step_bridge(G.replace(anti_windup=False), BridgeState(0.001, 0.0, 0.0, True, True),
-                       0.0, 0.001, 0.002, 6.0, True)
+    s, o = step_bridge(G.replace(anti_windup=False), ENGAGED, *ENGAGED_IN, 6.0, True)
     assert o.tau == 6.0 and o.saturated
     assert s.integrator == pytest.approx(0.0012, rel=1e-12)
 

@@ -1,9 +1,11 @@
 """Development-time generator of the Lagrangian terms of the nonlinear model.
 
-Run ``python -m plant.derive`` to regenerate plant/_lagrange.py. It needs sympy, which
-is a development dependency only: the runtime imports the generated file.
+Run ``.venv/bin/python -m roller_rig.plant.derive`` to regenerate plant/_lagrange.py.
+It needs sympy, which is a development dependency only: the runtime imports the
+generated file.
 
-From the kinetic energy (3) and potential energy (4), with the kinematics (5)-(6):
+From the kinetic energy (3) and potential energy (4) of the paper (Schwarz, Heckmann,
+Keck, Modelica Conference 2015), with the kinematics (5)-(6):
     alpha_i = -Gamma y_i,   z_i = (d f / 2) (1 / cos psi_i - 1) + y_i tan(alpha_i),
 the Euler-Lagrange equations (2) of the four coordinates q = (y_f, y_r, psi_f, psi_r)
 read  M(q) q'' = Q - h(q, q'),  h = M'(q) q' - dT/dq + dV/dq.

@@ -1,4 +1,5 @@
-"""Eigenvalue analysis of the linear model over the roller speed v_R (paper Figures 5, 6).
+"""Eigenvalue analysis of the linear model over the roller speed v_R (Figures 5 and 6 of
+Schwarz, Heckmann, Keck, Modelica Conference 2015).
 
 :func:`sweep` computes all 12 eigenvalues at every speed in one batched LAPACK call,
 then orders them into continuous branches (each branch one mode followed over v_R,
@@ -64,7 +65,10 @@ def track_branches(eig: CArray) -> CArray:
 def sweep(
     p: PlantParams, vmin: float = 0.1, vmax: float = 50.0, step: float = 0.1
 ) -> Sweep:
-    """All eigenvalues of eq. (13) for v_R = vmin, vmin + step, ..., vmax [m/s]."""
+    """All eigenvalues of eq. (13) for v_R = vmin, vmin + step, ..., vmax [m/s].
+
+    Needs 0 < vmin <= vmax and step > 0 (ValueError otherwise); eigenvalues in [1/s].
+    """
     if not 0.0 < vmin <= vmax:
         raise ValueError(f"need 0 < vmin <= vmax, got vmin={vmin}, vmax={vmax}")
     if not step > 0.0:

@@ -1,4 +1,5 @@
-"""Frequency-response estimation from plain time series (paper Figure 7).
+"""Frequency-response estimation from plain time series (Figure 7 of Schwarz, Heckmann,
+Keck, Modelica Conference 2015).
 
 The estimator takes sampled signals only, so the same code serves a simulation and a
 log recorded on the rig (`rig frf --log`). Spectral densities by Welch's method
@@ -33,11 +34,13 @@ class Frf:
 
     @property
     def magnitude_db(self) -> Array:
+        """20 log10 |H| [dB]."""
         out: Array = 20.0 * np.log10(np.abs(self.H))
         return out
 
     @property
     def phase_deg(self) -> Array:
+        """The phase of H, unwrapped over f [deg]."""
         out: Array = np.degrees(np.unwrap(np.angle(self.H)))
         return out
 
@@ -47,6 +50,7 @@ def estimate_frf(u: Array, y: Array, fs: float, *, r: Array | None = None,
     """Estimate the response from u to y sampled at fs [Hz] (see the module docstring).
 
     If the excitation r is given, H = S_ry / S_ru (closed loop); else H = S_uy / S_uu.
+    nperseg: Welch segment length [samples]; the frequency resolution is fs / nperseg.
     """
     u = np.asarray(u, dtype=float)
     y = np.asarray(y, dtype=float)

@@ -3,10 +3,11 @@
 Classical solution (Hertz 1882; Johnson 1985, "Contact Mechanics", section 4.2):
 the relative curvatures A (rolling direction x) and B (lateral y) of the two
 bodies, A = (1/R1x + 1/R2x)/2, B = (1/R1y + 1/R2y)/2, fix the eccentricity e of the
-ellipse through the complete elliptic integrals K(e), E(e); then the semi-axes are
-a and b follow in closed form (the paper's eq. (10), after Popp & Schiehlen
-2010, is the same solution written with Hertz's coefficients m, n). Equal elastic
-constants for wheel and roller are assumed (both steel).
+ellipse through the complete elliptic integrals K(e), E(e); then the semi-axes a and
+b follow in closed form (eq. (10) of Schwarz, Heckmann, Keck, Modelica Conference
+2015, after Popp & Schiehlen 2010, is the same solution written with Hertz's
+coefficients m, n). Equal elastic constants for wheel and roller are assumed (both
+steel).
 """
 
 from __future__ import annotations

@@ -62,6 +62,7 @@ class Ros2:
     h with n_sub equal sub-steps, u held constant). A sub-step across which the regime
     changes (a wheel sticks or slips between the two stages) is halved, up to
     ``max_depth`` times, so the switch is located to h / n_sub / 2**max_depth.
+    n_sub >= 1 (ValueError otherwise).
     """
 
     def __init__(

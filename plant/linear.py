@@ -1,4 +1,5 @@
-"""The linear analytical model, exactly as printed in the paper's eq. (12)-(13).
+"""The linear analytical model, exactly as printed in eq. (12)-(13) of Schwarz, Heckmann,
+Keck, Modelica Conference 2015.
 
     T x' = B u + (A1 + A2) x,
     x = (y_f, y_r, psi_f, psi_r, dy_f, dy_r, dpsi_f, dpsi_r,

@@ -1,4 +1,5 @@
-"""The nonlinear analytical model of the paper's section 3.2, eq. (1)-(11).
+"""The nonlinear analytical model of section 3.2, eq. (1)-(11), of Schwarz, Heckmann, Keck,
+Modelica Conference 2015.
 
 State x (12, the same coordinates as the linear model):
     (y_f, y_r, psi_f, psi_r, dy_f, dy_r, dpsi_f, dpsi_r,
@@ -107,6 +108,7 @@ def make_rhs(
     energy test); ``saturation=False`` drops the mu F_N limit (Kalker's law unlimited).
     The returned function is pure: it reads only its arguments and the constants bound
     here. x and u are any float sequences; the result is a new list of 12 floats.
+    Needs v_R > 0 (the creepages are referred to v_R; ValueError otherwise).
     """
     if not v_R > 0.0:
         raise ValueError(f"the nonlinear model needs v_R > 0 (slip is referred to v_R), got {v_R}")

@@ -5,7 +5,13 @@ with its source. :func:`load_plant_params` validates them (unknown, missing and
 non-physical keys are refused, naming the key and the file) and derives the rest:
 the shear modulus G, the normal force per wheel F_N, the contact ellipse a, b (Hertz),
 the Kalker coefficients C11, C22, C23 (Kalker's table), the extended coefficients
-c11, c22, c23 of eq. (13) and the geometric constants Gamma, zeta, eta, r_bar.
+c11, c22, c23 of eq. (13) of Schwarz, Heckmann, Keck, Modelica Conference 2015, and the
+geometric constants Gamma, zeta, eta, r_bar.
+
+Accepted ranges (the fields' bounds, refused on load with the key and the file named):
+f <= 2 m, r0 <= 1 m, e <= 30 m, d <= 0.2 rad, E 1e9..1e12 Pa, nu 0..0.5, mu <= 1,
+g <= 20 m/s^2, k >= 0, every other primary value > 0; track "roller" (finite rR) or
+"rail" (rR infinite).
 """
 
 from __future__ import annotations

@@ -1,4 +1,7 @@
-"""Plots of the analyses (matplotlib, Agg backend: no display needed)."""
+"""Plots of the analyses (matplotlib, Agg backend: no display needed).
+
+Figure numbers are those of Schwarz, Heckmann, Keck, Modelica Conference 2015.
+"""
 
 from __future__ import annotations
 

@@ -46,7 +46,8 @@ from roller_rig.drivers.can_plant import PlantCanInterface, PlantOutputs
 from roller_rig.drivers.codec import Codec
 from roller_rig.drivers.e2e import E2EReceiver, E2ESender, E2EStatus
 from roller_rig.drivers.registry import BusConfig
-from roller_rig.rig.daemon.daemon import Daemon, load_rig_config
+from roller_rig.rig.daemon.config import load_rig_config
+from roller_rig.rig.daemon.daemon import Daemon
 from roller_rig.rig.daemon.safety import Request, State
 from roller_rig.rig.runtime.loop import Loop
 from roller_rig.rig.signals import LaserMeasurement, LateralReference

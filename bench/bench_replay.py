@@ -44,6 +44,7 @@ import tempfile
 import time
 from pathlib import Path
 
+from roller_rig.rig.daemon.channels import Laser
 from roller_rig.rig.recording import reader as logread
 from roller_rig.rig.tools import replay as replay_mod
 from roller_rig.rig.tools.replay import load_replay_log, replay
@@ -195,7 +196,7 @@ def build_long_log(k: int, out: Path, message_index: bool = False) -> Path:
         metadata = [(m.name, dict(m.metadata)) for m in reader.iter_metadata()]
     first = min(t for _, t, _ in messages)
     span = max(t for _, t, _ in messages) - first + 1_000_000
-    laser = next(c.id for c in summary.channels.values() if c.topic == "/meas/laser")
+    laser = next(c.id for c in summary.channels.values() if c.topic == Laser.topic)
     laser_msg = next(d for cid, _, d in messages if cid == laser)
     with out.open("wb") as fh:
         w = Writer(

@@ -22,22 +22,21 @@ from roller_rig.drivers.can_plant import PlantCanInterface, PlantOutputs
 from roller_rig.drivers.can_rig import WHEELS
 from roller_rig.drivers.codec import Codec
 from roller_rig.drivers.registry import BusConfig
-from roller_rig.rig.daemon.daemon import (
-    TOPIC_BUS_HEALTH,
-    TOPIC_CAN_RX,
-    TOPIC_CAN_TX,
-    TOPIC_CASCADE,
-    TOPIC_FAULTS,
-    TOPIC_LASER,
-    TOPIC_REFERENCE,
-    TOPIC_STATE,
-    TOPIC_TIMING,
-    TOPIC_TORQUE,
-    TOPIC_TRANSITIONS,
-    Daemon,
-    RigConfig,
-    load_rig_config,
+from roller_rig.rig.daemon.channels import (
+    BusHealth,
+    CanRx,
+    CanTx,
+    Cascade,
+    Faults,
+    Laser,
+    Reference,
+    Safety,
+    Timing,
+    Torque,
+    Transitions,
 )
+from roller_rig.rig.daemon.config import RigConfig, load_rig_config
+from roller_rig.rig.daemon.daemon import Daemon
 from roller_rig.rig.daemon.safety import Request, State
 from roller_rig.rig.errors import ConfigError
 from roller_rig.rig.recording import reader as logread
@@ -312,22 +311,22 @@ def test_the_recording_holds_every_channel(tmp_path: Path) -> None:
     info = logread.read_info(path)
     counts = {c.topic: c.count for c in info.channels}
     cycles = r.k
-    for topic in (TOPIC_LASER, TOPIC_REFERENCE, TOPIC_CASCADE, TOPIC_TORQUE, TOPIC_STATE,
-                  TOPIC_TIMING):
+    for topic in (Laser.topic, Reference.topic, Cascade.topic, Torque.topic, Safety.topic,
+                  Timing.topic):
         assert counts[topic] == cycles, topic
-    assert counts[TOPIC_CAN_TX] >= cycles  # a torque frame every cycle, heartbeats too
-    assert counts[TOPIC_CAN_RX] >= 2 * (cycles - 20)  # two laser frames a cycle
-    assert counts[TOPIC_BUS_HEALTH] == math.ceil(cycles / r.cfg.daemon.health_decimation)
-    assert counts[TOPIC_FAULTS] == 1
-    assert counts[TOPIC_TRANSITIONS] == 3
+    assert counts[CanTx.topic] >= cycles  # a torque frame every cycle, heartbeats too
+    assert counts[CanRx.topic] >= 2 * (cycles - 20)  # two laser frames a cycle
+    assert counts[BusHealth.topic] == math.ceil(cycles / r.cfg.daemon.health_decimation)
+    assert counts[Faults.topic] == 1
+    assert counts[Transitions.topic] == 3
     names = [(m.data["from_state"], m.data["to_state"]) for m in info.transitions]
     assert names == [("DISABLED", "READY"), ("READY", "RUNNING"), ("RUNNING", "FAULT")]
-    torque = logread.load_topic(path, TOPIC_TORQUE)
+    torque = logread.load_topic(path, Torque.topic)
     assert torque["torque_limit"].max() > 0.0
-    cascade = logread.load_topic(path, TOPIC_CASCADE)
+    cascade = logread.load_topic(path, Cascade.topic)
     assert set(cascade) >= {"e_y_f", "psi_ref_f", "e_psi_r", "integrator_r", "saturated_f"}
     tx = [f for f in logread.iter_frames(path) if f.can_id == 0x100]
-    assert len(tx) == counts[TOPIC_CAN_TX] - sum(
+    assert len(tx) == counts[CanTx.topic] - sum(
         1 for f in logread.iter_frames(path) if f.can_id == 0x090
     )
     assert "BA_DEF_" in logread.read_attachment(path, "rig.dbc").decode()

@@ -19,8 +19,11 @@ import pytest
 from test_daemon import FakePlant, make_config
 
 from roller_rig.drivers.zenoh_session import ZenohSessionConfig
-from roller_rig.rig.daemon.daemon import TOPIC_LOOP_STATS, TOPIC_OPERATOR, Daemon, OperatorConfig
-from roller_rig.rig.daemon.operator import OperatorClient, OperatorInterface, check_reference
+from roller_rig.rig.daemon.channels import LoopSummary, Operator
+from roller_rig.rig.daemon.client import OperatorClient
+from roller_rig.rig.daemon.config import OperatorConfig
+from roller_rig.rig.daemon.daemon import Daemon
+from roller_rig.rig.daemon.operator import OperatorInterface, check_reference
 from roller_rig.rig.errors import OperationError
 from roller_rig.rig.recording import reader as logread
 
@@ -150,9 +153,9 @@ def test_commands_round_trip_over_zenoh(live: Live) -> None:
     a = live.cmd("record", action="stop")
     assert a["accepted"] and "recording stopped" in a["reason"], a
     counts = {c.topic: c.count for c in logread.read_info(a["path"]).channels}
-    assert counts[TOPIC_OPERATOR] == 8  # every command answered before the stop
-    assert counts[TOPIC_LOOP_STATS] >= 1
-    ops = [m.data for m in logread.iter_messages(a["path"], TOPIC_OPERATOR)]
+    assert counts[Operator.topic] == 8  # every command answered before the stop
+    assert counts[LoopSummary.topic] >= 1
+    ops = [m.data for m in logread.iter_messages(a["path"], Operator.topic)]
     assert ops[0] == {"command": "enable", "arguments": "{}", "accepted": True,
                       "reason": "enable requested by the operator"}
     a = live.cmd("record", action="stop")

@@ -82,8 +82,8 @@ def _print_status(doc: dict[str, Any]) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from roller_rig.rig.daemon.daemon import load_operator_config
-    from roller_rig.rig.daemon.operator import OperatorClient
+    from roller_rig.rig.daemon.client import OperatorClient
+    from roller_rig.rig.daemon.config import load_operator_config
     from roller_rig.rig.errors import ConfigError
 
     if not args.wait > 0:

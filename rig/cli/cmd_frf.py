@@ -28,11 +28,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", metavar="FILE", help="write f, magnitude, phase, coherence")
     p.add_argument("--plot", metavar="FILE.png", help="write the Bode plot")
     p.add_argument("--log", type=Path, metavar="LOG.mcap",
-                   help="estimate from a recording instead of a simulation: logged torque "
-                        "command tau_f (/cmd/torque) -> measured y_f (/meas/laser)")
+                   help="estimate from a daemon's recording instead of a simulation: the "
+                        "logged torque command tau_f -> the measured y_f")
     p.add_argument("--excitation", metavar="TOPIC.FIELD",
-                   help="with --log: the logged excitation r (e.g. /cmd/excitation.tau_f); "
-                        "default that channel if the log has it, else H1 = S_uy/S_uu")
+                   help="with --log: the logged excitation r; default the daemon's "
+                        "excitation channel if the log has it, else H1 = S_uy/S_uu")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -91,25 +91,24 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-DEFAULT_EXCITATION = ("/cmd/excitation", "tau_f")
-"""The excitation channel and field ``--log`` uses when present (an added chirp torque)."""
-
-
 def _from_log(args: argparse.Namespace) -> int:
     """``rig frf --log``: tau_f -> y_f from a recording (docs/logging.md, Replay)."""
     from roller_rig.plant.frf import Frf, estimate_frf
+    from roller_rig.rig.daemon.channels import Excitation, Laser, Torque
     from roller_rig.rig.errors import LogFormatError
     from roller_rig.rig.recording import reader as logread
     from roller_rig.rig.tools.replay import params_from_log_config
 
     path = args.log
-    torque = logread.load_topic(path, "/cmd/torque")
-    laser = logread.load_topic(path, "/meas/laser")
-    for name, arr, field in (("/cmd/torque", torque, "tau_f"), ("/meas/laser", laser, "y_f")):
+    u_name, y_name = Torque.tau_f.name, Laser.y_f.name
+    torque = logread.load_topic(path, Torque.topic)
+    laser = logread.load_topic(path, Laser.topic)
+    for name, arr, field in ((Torque.topic, torque, u_name), (Laser.topic, laser, y_name)):
         if field not in arr:
             raise LogFormatError(f"{path}: channel {name} has no field {field}")
     topics = {c.topic: c for c in logread.read_info(path).channels}
-    exc_topic, exc_field = DEFAULT_EXCITATION
+    # the excitation used when present: an added chirp torque
+    exc_topic, exc_field = Excitation.topic, Excitation.tau_f.name
     if args.excitation:
         exc_topic, _, exc_field = args.excitation.rpartition(".")
         if not exc_topic or exc_topic not in topics:
@@ -124,8 +123,8 @@ def _from_log(args: argparse.Namespace) -> int:
             raise LogFormatError(f"{path}: channel {exc_topic} has no field {exc_field}")
         t = np.intersect1d(t, ex["t_ns"])
         r_all = np.asarray(ex[exc_field], dtype=float)[np.searchsorted(ex["t_ns"], t)]
-    u_all = np.asarray(torque["tau_f"], dtype=float)[np.searchsorted(torque["t_ns"], t)]
-    y_all = np.asarray(laser["y_f"], dtype=float)[np.searchsorted(laser["t_ns"], t)]
+    u_all = np.asarray(torque[u_name], dtype=float)[np.searchsorted(torque["t_ns"], t)]
+    y_all = np.asarray(laser[y_name], dtype=float)[np.searchsorted(laser["t_ns"], t)]
     ok = np.isfinite(u_all) & np.isfinite(y_all)
     if r_all is not None:
         ok &= np.isfinite(r_all)
@@ -141,15 +140,15 @@ def _from_log(args: argparse.Namespace) -> int:
             start = None
     a, b = best
     if b - a < 64:
-        raise LogFormatError(f"{path}: fewer than 64 consecutive cycles with a finite tau_f "
-                             f"and y_f ({b - a}); nothing to estimate")
+        raise LogFormatError(f"{path}: fewer than 64 consecutive cycles with a finite "
+                             f"{u_name} and {y_name} ({b - a}); nothing to estimate")
     config = json.loads(logread.read_attachment(path, "config.json"))
     fs = params_from_log_config(config, str(path)).f_s
     u = u_all[a:b]
     y = y_all[a:b]
     if float(np.std(u)) == 0.0:
-        raise LogFormatError(f"{path}: tau_f is constant over the recording; the log has no "
-                             "excitation (record a chirp or a step)")
+        raise LogFormatError(f"{path}: {u_name} is constant over the recording; the log has "
+                             "no excitation (record a chirp or a step)")
     full = estimate_frf(u, y, fs, r=None if r_all is None else r_all[a:b])
     keep = full.f > 0.0
     e = Frf(f=full.f[keep], H=full.H[keep], coherence=full.coherence[keep])

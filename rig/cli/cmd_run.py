@@ -55,7 +55,8 @@ def _print_events(daemon: Daemon) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from roller_rig.rig.daemon.daemon import Daemon, load_rig_config
+    from roller_rig.rig.daemon.config import load_rig_config
+    from roller_rig.rig.daemon.daemon import Daemon
     from roller_rig.rig.daemon.operator import OperatorInterface
     from roller_rig.rig.errors import ConfigError
     from roller_rig.rig.runtime.rt import ThreadRaiser, set_helper_rt

@@ -24,8 +24,8 @@ Key expressions, ``P`` = ``[operator] key_prefix`` (default ``rig/daemon``):
 ``P/alive``            liveliness the daemon's token
 =====================  =========  =====================================================
 
-Payloads are JSON objects (UTF-8). :class:`OperatorClient` is the other side, used by
-``rig ctl``.
+Payloads are JSON objects (UTF-8). :class:`rig.daemon.client.OperatorClient` is the
+other side, used by ``rig ctl``.
 """
 
 from __future__ import annotations
@@ -34,12 +34,14 @@ import json
 import math
 import threading
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass
 from typing import Any
 
-from roller_rig.drivers.zenoh_session import ZenohSessionConfig, open_session
-from roller_rig.rig.daemon.daemon import Daemon, LoopCommand, OperatorConfig
+from roller_rig.drivers.zenoh_session import open_session
+from roller_rig.rig.daemon.config import OperatorConfig
+from roller_rig.rig.daemon.cycle import LoopCommand
+from roller_rig.rig.daemon.daemon import Daemon
 from roller_rig.rig.daemon.safety import Request, State
 from roller_rig.rig.errors import OperationError, RigError
 from roller_rig.rig.runtime.rt import set_helper_rt
@@ -496,95 +498,3 @@ class OperatorInterface:
         return Answer(
             "record", False, f"action must be 'start' or 'stop', got {action!r}", state, {}
         )
-
-
-# ---------------------------------------------------------------------------- client
-class OperatorClient:
-    """The operator's side: find the daemon, send commands, read the status.
-
-    config: the daemon's ``[operator]`` table; its zenoh endpoints are mirrored (the
-    client connects to what the daemon listens on) unless ``connect`` is given.
-    """
-
-    def __init__(self, config: OperatorConfig, connect: tuple[str, ...] = ()) -> None:
-        self.cfg = config
-        z = config.zenoh.mirrored()
-        if connect:
-            z = ZenohSessionConfig(
-                mode=z.mode,
-                listen=(),
-                connect=connect,
-                multicast_scouting=z.multicast_scouting,
-                gossip_scouting=z.gossip_scouting,
-            )
-        self.zenoh = z
-        self.session: Any = open_session(z)
-
-    def close(self) -> None:
-        """Close the session (always, in ``finally``)."""
-        session, self.session = self.session, None
-        if session is not None:
-            session.close()
-
-    def __enter__(self) -> OperatorClient:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
-
-    def _no_daemon(self, key: str, wait_s: float) -> OperationError:
-        return OperationError(
-            f"no rig daemon answering on {key} within {wait_s:g} s "
-            f"(connecting to {', '.join(self.zenoh.connect) or 'nothing'}; is `rig run` up?)"
-        )
-
-    def wait_for_daemon(self, wait_s: float = 2.0) -> None:
-        """Wait until the daemon's liveliness token is visible; OperationError if not."""
-        key = self.cfg.key("alive")
-        deadline = time.monotonic() + wait_s
-        while True:
-            left = deadline - time.monotonic()
-            if left <= 0:
-                raise self._no_daemon(key, wait_s)
-            for reply in self.session.liveliness().get(key, timeout=min(left, 0.5)):
-                if reply.ok is not None:
-                    return
-            time.sleep(min(0.05, max(0.0, deadline - time.monotonic())))
-
-    def _get(self, key: str, payload: str, timeout_s: float) -> dict[str, Any]:
-        for reply in self.session.get(key, payload=payload, timeout=timeout_s):
-            if reply.ok is not None:
-                doc = json.loads(reply.ok.payload.to_string())
-                if not isinstance(doc, dict):
-                    raise OperationError(f"{key}: unexpected answer {doc!r}")
-                return doc
-            raise OperationError(f"{key}: error reply: {reply.err.payload.to_string()}")
-        raise self._no_daemon(key, timeout_s)
-
-    def command(
-        self, name: str, arguments: Mapping[str, Any] | None = None, wait_s: float = 2.0
-    ) -> dict[str, Any]:
-        """Send command ``name`` (see :data:`COMMANDS`) and return the daemon's answer
-        (keys: command, accepted, reason, state, ...). OperationError if no daemon
-        answers within ``wait_s`` [s] (plus the daemon's command timeout)."""
-        if name not in COMMANDS:
-            raise OperationError(f"unknown command {name!r}; known: {', '.join(COMMANDS)}")
-        self.wait_for_daemon(wait_s)
-        return self._get(
-            self.cfg.key(f"cmd/{name}"),
-            json.dumps(dict(arguments or {})),
-            wait_s + self.cfg.command_timeout_s,
-        )
-
-    def status(self, wait_s: float = 2.0) -> dict[str, Any]:
-        """The daemon's status document."""
-        self.wait_for_daemon(wait_s)
-        return self._get(self.cfg.key("status"), "", wait_s)
-
-    def subscribe(self, suffix: str, callback: Callable[[dict[str, Any]], None]) -> Any:
-        """Subscribe to ``P/<suffix>`` (e.g. "telemetry/state") with a JSON callback."""
-
-        def on_sample(sample: Any) -> None:
-            callback(json.loads(sample.payload.to_string()))
-
-        return self.session.declare_subscriber(self.cfg.key(suffix), on_sample)

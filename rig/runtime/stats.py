@@ -193,6 +193,18 @@ class LoopStats:
         # The count goes last: a reader that sees it sees the samples before it.
         self.cycles += 1
 
+    def last_phases_ns(self) -> tuple[int, int, int, int]:
+        """The most recently recorded cycle's (lateness, read, update, write) [ns].
+
+        All zero before the first cycle and after :meth:`reset`. Cheap enough for the
+        loop thread (four reads of the ring buffers); from another thread the four
+        values may belong to two consecutive cycles.
+        """
+        j = self._i - 1
+        if j < 0:
+            j = self.stats_window - 1
+        return self._lateness[j], self._read[j], self._update[j], self._write[j]
+
     def summary(self) -> LoopStatsSummary | None:
         """Statistics of the most recent cycles, or None before the first cycle.
 

@@ -54,18 +54,16 @@ from numpy.typing import NDArray
 
 from roller_rig.drivers.can_link import BusFactory, error_frame
 from roller_rig.drivers.can_plant import TX_FRAMES, PlantCanInterface
-from roller_rig.drivers.can_rig import WHEELS, ConverterState, LaserState, PlantState, RollerState
+from roller_rig.drivers.can_rig import ConverterState, LaserState, PlantState, RollerState
 from roller_rig.drivers.codec import Codec
 from roller_rig.drivers.registry import DEFAULT_BUS_TOML, BusConfig
 from roller_rig.drivers.zenoh_session import ZenohSessionConfig, open_session
 from roller_rig.plant.integrate import Ros2
-from roller_rig.plant.linear import STATE_NAMES
 from roller_rig.plant.nonlinear import make_rhs
 from roller_rig.plant.params import PlantParams, load_plant_params
 from roller_rig.rig.config import CONFIG_DIR, apply_overrides, bounded, from_table, load_toml
 from roller_rig.rig.errors import ConfigError, InitializationError, RigError
 from roller_rig.rig.recording.recorder import (
-    Field,
     Recorder,
     RecorderConfig,
     RecorderStatus,
@@ -74,6 +72,8 @@ from roller_rig.rig.recording.recorder import (
 from roller_rig.rig.runtime.loop import Loop, LoopResult
 from roller_rig.rig.runtime.rt import LoopConfig, describe, loop_config_from_doc
 from roller_rig.rig.runtime.stats import LoopStats
+from roller_rig.rig.sim import channels
+from roller_rig.rig.sim.channels import Faults, Laser, ModelState, Timing, Torque
 from roller_rig.rig.sim.faults import (
     LASER_FRAMES,
     Fault,
@@ -90,18 +90,9 @@ PLANT_SIM_TABLES = ("plant_sim", "loop", "files", "recorder")
 OVERRIDE_SECTIONS = (*PLANT_SIM_TABLES, "bus")
 """Sections a ``section.key=value`` override of :func:`load_setup` may name."""
 
-# Topics of the plant's recording (docs/plant-sim.md, "Recording").
 RECORDING_LINE = "plant: recording to "
 """The line `rig plant` prints on stdout, followed by the recording's path, when it
 records: a parent process (the demo) reads the path from it."""
-
-TOPIC_CAN_RX = "/can/rx"
-TOPIC_CAN_TX = "/can/tx"
-TOPIC_STATE = "/plant/state"
-TOPIC_TORQUE = "/plant/torque"
-TOPIC_LASER = "/plant/laser"
-TOPIC_TIMING = "/plant/timing"
-TOPIC_FAULTS = "/plant/faults"
 
 _I_LASER_F = TX_FRAMES.index("LASER_F")
 _I_LASER_R = TX_FRAMES.index("LASER_R")
@@ -527,7 +518,7 @@ class PlantSimulator:
         """The plant's MCAP recorder; started by :meth:`open` when ``[recorder] enabled``."""
         self.recorder_start_error = ""
         """Why the recording did not start ("" if it did or was not asked for)."""
-        self._register_channels()
+        self._ch = channels.register(self.recorder, setup.bus.channel)
         # the writer works between the plant's cycles, not during them, and with the RT
         # options on the loop's core beneath the loop (rig/recorder.py, align_to_loop)
         prio, cpus = shipper_rt(setup.loop)
@@ -549,95 +540,10 @@ class PlantSimulator:
         loop = self.loop
         return loop.t0_ns if loop is not None and loop.running else 0
 
-    def _register_channels(self) -> None:
-        rec = self.recorder
-        bus = self.setup.bus.channel
-        self._ch_can_rx = rec.register_frame_channel(TOPIC_CAN_RX, bus=bus, direction="rx")
-        self._ch_can_tx = rec.register_frame_channel(TOPIC_CAN_TX, bus=bus, direction="tx")
-        units = (
-            "m",
-            "m",
-            "rad",
-            "rad",
-            "m/s",
-            "m/s",
-            "rad/s",
-            "rad/s",
-            "rad/s",
-            "rad/s",
-            "rad/s",
-            "rad/s",
-        )
-        self._ch_state = rec.register_channel(
-            TOPIC_STATE,
-            "rig.PlantModelState",
-            [
-                Field("t_sim", unit="s", description="simulated time (cycles x period)"),
-                Field("v_R", unit="m/s", description="roller surface speed"),
-                *(
-                    Field(n, unit=u, description="model state (plant/nonlinear.py)")
-                    for n, u in zip(STATE_NAMES, units, strict=True)
-                ),
-            ],
-            description="True state of the nonlinear model after this cycle's step; "
-            "wheel speed omega_ij = -v_R / r0 + dOmega_ij",
-        )
-        wheels = WHEELS
-        self._ch_torque = rec.register_channel(
-            TOPIC_TORQUE,
-            "rig.PlantTorque",
-            [
-                *(
-                    Field(f"cmd_{w}", unit="N m", description="newest valid TORQUE_CMD")
-                    for w in wheels
-                ),
-                *(Field(f"tau_{w}", unit="N m", description="converter output") for w in wheels),
-                Field("tau_f", unit="N m", description="into the model: (tau_fr - tau_fl) / 2"),
-                Field("tau_r", unit="N m", description="into the model: (tau_rr - tau_rl) / 2"),
-                Field("fresh", "boolean", description="a torque frame within cmd_timeout_s"),
-                Field("conv_state", "integer", description="ConverterState of all four"),
-            ],
-            description="Torques of the four converters and the bridge torques applied",
-        )
-        self._ch_laser = rec.register_channel(
-            TOPIC_LASER,
-            "rig.PlantLaser",
-            [
-                Field("y_f", unit="m", description="LASER_F value (noise, latency, quantised)"),
-                Field("psi_f", unit="rad", description="LASER_F value"),
-                Field("y_r", unit="m", description="LASER_R value"),
-                Field("psi_r", unit="rad", description="LASER_R value"),
-                Field("laser_state_f", "integer", description="LaserState (1 out of range)"),
-                Field("laser_state_r", "integer", description="LaserState"),
-                Field("sent_f", "boolean", description="LASER_F sent this cycle"),
-                Field("sent_r", "boolean", description="LASER_R sent this cycle"),
-            ],
-            description="Laser readings as the plant sends them (the frame clamps values "
-            "beyond the DBC range)",
-        )
-        self._ch_timing = rec.register_channel(
-            TOPIC_TIMING,
-            "rig.PlantTiming",
-            [
-                Field("dt", unit="s", description="actual period of this cycle"),
-                Field("lateness", unit="s", description="previous cycle's start lateness"),
-                Field("read", unit="s", description="previous cycle's read time"),
-                Field("update", unit="s", description="previous cycle's update time"),
-                Field("write", unit="s", description="previous cycle's write time"),
-                Field("skipped", "integer", description="periods lost just before this cycle"),
-                Field("overruns", "integer", description="overruns so far"),
-                Field("lost_periods", "integer", description="periods lost so far"),
-                Field("plant_state", "integer", description="PlantState (2 DEGRADED)"),
-                Field("jacobian_refreshes", "integer", description="so far"),
-            ],
-            description="The plant's own loop timing and lost real time",
-        )
-        self._ch_faults = rec.register_fault_channel(TOPIC_FAULTS)
-
     # The frame tap (drivers/can_rig.py FrameTap): called inside iface.read/write.
     def _on_frame(self, msg: can.Message, sent: bool) -> None:
         self.recorder.push_frame(
-            self._ch_can_tx if sent else self._ch_can_rx,
+            self._ch.can_tx if sent else self._ch.can_rx,
             self._t_ns,
             msg.arbitration_id,
             msg.is_fd,
@@ -698,7 +604,8 @@ class PlantSimulator:
                 self.command_errors.append(str(exc))
                 self.n_command_errors += 1
             # the command thread, not the loop: log time is the monotonic clock now
-            self.recorder.push(self._ch_faults, time.monotonic_ns(), ("refused", str(exc)))
+            row = Faults.row("refused", str(exc))
+            self.recorder.push(self._ch.faults, time.monotonic_ns(), row)
             raise
         self.inject(fault)
         return fault.describe()
@@ -820,25 +727,9 @@ class PlantSimulator:
         if rec.recording:  # tuples of floats, ints and bools only; push never blocks
             t_ns = self._t_ns
             push = rec.push
-            push(self._ch_state, t_ns, (self.sim_time, self.v_R, *self.x.tolist()))
-            push(
-                self._ch_torque,
-                t_ns,
-                (
-                    cmd[0],
-                    cmd[1],
-                    cmd[2],
-                    cmd[3],
-                    act[0],
-                    act[1],
-                    act[2],
-                    act[3],
-                    tau_f,
-                    tau_r,
-                    fresh,
-                    state,
-                ),
-            )
+            ch = self._ch
+            push(ch.state, t_ns, ModelState.row(self.sim_time, self.v_R, self.x))
+            push(ch.torque, t_ns, Torque.row(cmd, act, tau_f, tau_r, fresh, state))
 
     def _next_level(self, x: NDArray[np.float64]) -> None:
         """Switch to the next v_R level: omega_ij is kept, so dOmega is re-based."""
@@ -922,27 +813,20 @@ class PlantSimulator:
         if rec.recording:
             t_ns = self._t_ns
             push = rec.push
+            ch = self._ch
+            push(ch.laser, t_ns, Laser.row(out, ls, sent_f, sent_r))
+            refreshes = self._refreshes_before + self._stepper.refreshes
             push(
-                self._ch_laser, t_ns, (out[0], out[1], out[2], out[3], ls[0], ls[1], sent_f, sent_r)
-            )
-            stats = self.stats  # the previous cycle's phases (this one is not stored yet)
-            j = stats._i - 1
-            if j < 0:
-                j = stats.stats_window - 1
-            push(
-                self._ch_timing,
+                ch.timing,
                 t_ns,
-                (
+                Timing.row(
                     dt,
-                    stats._lateness[j] * 1e-9,
-                    stats._read[j] * 1e-9,
-                    stats._update[j] * 1e-9,
-                    stats._write[j] * 1e-9,
+                    self.stats,  # the previous cycle's phases (this one is not stored yet)
                     self._skipped,
                     self.overruns,
                     self.lost_periods,
                     self.plant_state,
-                    self._refreshes_before + self._stepper.refreshes,
+                    refreshes,
                 ),
             )
         if t >= self._t_end:
@@ -954,7 +838,7 @@ class PlantSimulator:
         self.events.append((t, text))
         self.n_events += 1
         # rare (a fault applied or ended): two short strings are fine in the loop
-        self.recorder.push(self._ch_faults, self._t_ns, (code, text))
+        self.recorder.push(self._ch.faults, self._t_ns, Faults.row(code, text))
 
     def _schedule(self, fault: Fault) -> None:
         at = fault.at if fault.at is not None else 0.0

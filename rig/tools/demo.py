@@ -141,8 +141,8 @@ def run_demo(
     say: Callable[[str], None] = print,
 ) -> DemoResult:
     """Run the main job; returns what it produced. Raises RigError on failure."""
-    from roller_rig.rig.daemon.daemon import load_rig_config
-    from roller_rig.rig.daemon.operator import OperatorClient
+    from roller_rig.rig.daemon.client import OperatorClient
+    from roller_rig.rig.daemon.config import load_rig_config
 
     if transport == "auto":
         transport = "vcan" if vcan_available() else "zenoh"
@@ -406,13 +406,18 @@ def _summarise(
     ``since_ns`` (``time.monotonic_ns``, the clock of the daemon's log times)."""
     import numpy as np
 
+    from roller_rig.rig.daemon.channels import Laser, Reference, Torque
     from roller_rig.rig.recording.reader import load_topic
 
     if recording is None or not recording.exists():
         raise RigError("the daemon reported no recording; nothing to plot")
-    laser = load_topic(recording, "/meas/laser")
-    ref = load_topic(recording, "/ref/lateral")
-    tau = load_topic(recording, "/cmd/torque")
+    laser = load_topic(recording, Laser.topic)
+    ref = load_topic(recording, Reference.topic)
+    tau = load_topic(recording, Torque.topic)
+    y_f, y_r = laser[Laser.y_f.name], laser[Laser.y_r.name]
+    y_ref_f = ref[Reference.y_ref_f.name]
+    tau_f, tau_r = tau[Torque.tau_f.name], tau[Torque.tau_r.name]
+    torque_limit = tau[Torque.torque_limit.name]
     t0 = int(laser["t_ns"][0])
     t = (laser["t_ns"] - t0) * 1e-9
     tr = (ref["t_ns"] - t0) * 1e-9
@@ -420,14 +425,14 @@ def _summarise(
     # settling after the step: from the first cycle at the full reference
     settling: float | None = None
     at_step = np.nonzero(
-        (np.abs(ref["y_ref_f"] - scenario.step_y) < 1e-9) & (ref["t_ns"] >= since_ns)
+        (np.abs(y_ref_f - scenario.step_y) < 1e-9) & (ref["t_ns"] >= since_ns)
     )[0]
     if at_step.size:
         t_step = float(tr[at_step[0]])
         t_back = float(tr[at_step[-1]])
         win = (t >= t_step) & (t <= t_back)
         err = np.maximum(
-            np.abs(laser["y_f"][win] - scenario.step_y), np.abs(laser["y_r"][win] - scenario.step_y)
+            np.abs(y_f[win] - scenario.step_y), np.abs(y_r[win] - scenario.step_y)
         )
         outside = np.nonzero(err > 0.05 * scenario.step_y)[0]
         tw = t[win]
@@ -435,7 +440,7 @@ def _summarise(
             settling = 0.0
         elif outside[-1] < tw.size - 1:
             settling = float(tw[outside[-1] + 1] - t_step)
-    max_tau = float(np.nanmax(np.abs(np.r_[tau["tau_f"], tau["tau_r"]])))
+    max_tau = float(np.nanmax(np.abs(np.r_[tau_f, tau_r])))
     plot = out_dir / "demo.png"
     import matplotlib
 
@@ -443,12 +448,12 @@ def _summarise(
     import matplotlib.pyplot as plt
 
     fig, (ay, at) = plt.subplots(2, 1, figsize=(10, 7), sharex=True)
-    ay.plot(tr, ref["y_ref_f"] * 1e3, "k--", lw=1.2, label="y_ref (after slew limit)")
-    ay.plot(t, laser["y_f"] * 1e3, label="y_f measured")
-    ay.plot(t, laser["y_r"] * 1e3, label="y_r measured")
-    at.plot(tt, tau["tau_f"], label="tau_f")
-    at.plot(tt, tau["tau_r"], label="tau_r")
-    at.plot(tt, tau["torque_limit"], "grey", ls="--", lw=0.8, label="safety torque limit")
+    ay.plot(tr, y_ref_f * 1e3, "k--", lw=1.2, label="y_ref (after slew limit)")
+    ay.plot(t, y_f * 1e3, label=f"{Laser.y_f.name} measured")
+    ay.plot(t, y_r * 1e3, label=f"{Laser.y_r.name} measured")
+    at.plot(tt, tau_f, label=Torque.tau_f.name)
+    at.plot(tt, tau_r, label=Torque.tau_r.name)
+    at.plot(tt, torque_limit, "grey", ls="--", lw=0.8, label="safety torque limit")
     ay.set_ylabel("lateral displacement [mm]")
     at.set_ylabel("torque command [N m]")
     at.set_xlabel("t [s] since the recording started")

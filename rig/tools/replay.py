@@ -2,15 +2,17 @@
 
 Controller replay (``rig replay LOG.mcap``, docs/logging.md "Replay"). The daemon
 records, every cycle and with the same log time, the controller's inputs and outputs
-(rig/daemon.py, docs/logging.md "The daemon's channels"):
+(the channels of its catalogue, rig/daemon/channels.py; :data:`REQUIRED` names the
+topics and fields replay reads):
 
-* ``/meas/laser``   y_f, psi_f, y_r, psi_r: the measurement given to the controller;
-* ``/ref/lateral``  y_ref_f, y_ref_r: the reference after the slew limit;
-* ``/rig/state``    controller_active: the enable flag;
-* ``/cmd/torque``   tau_f, tau_r (the torque sent: the controller's output, zero while
-  inactive) and torque_limit (the safety limit given to the controller);
-* ``/ctrl/cascade`` the controller's internals per bridge (integrator, filtered yaw
-  rate, validity, ...), used to reconstruct the state of a log that starts mid-run.
+* :class:`~rig.daemon.channels.Laser`: the measurement given to the controller;
+* :class:`~rig.daemon.channels.Reference`: the reference after the slew limit;
+* :class:`~rig.daemon.channels.Safety`: the enable flag (controller_active);
+* :class:`~rig.daemon.channels.Torque`: the torque sent (the controller's output, zero
+  while inactive) and the safety limit given to the controller;
+* :class:`~rig.daemon.channels.Cascade`: the controller's internals per bridge
+  (integrator, filtered yaw rate, validity), used to reconstruct the state of a log
+  that starts mid-run.
 
 :func:`load_replay_log` joins these on their log time (one row per cycle) and reads the
 controller parameters from the resolved configuration inside the log (attachment
@@ -67,34 +69,39 @@ from roller_rig.control.cascade import (
     params_from_document,
     step_bridge,
 )
+from roller_rig.rig.daemon.channels import Cascade, Laser, Reference, Safety, Torque
 from roller_rig.rig.errors import ConfigError, LogFormatError
 from roller_rig.rig.recording import reader as logread
+from roller_rig.rig.recording.catalogue import RecordChannel
+from roller_rig.rig.recording.recorder import Field
 
-TOPIC_LASER = "/meas/laser"
-TOPIC_REFERENCE = "/ref/lateral"
-TOPIC_STATE = "/rig/state"
-TOPIC_TORQUE = "/cmd/torque"
-TOPIC_CASCADE = "/ctrl/cascade"
+_NEEDED: tuple[tuple[type[RecordChannel], tuple[Field, ...]], ...] = (
+    (Laser, (Laser.y_f, Laser.psi_f, Laser.y_r, Laser.psi_r)),
+    (Reference, (Reference.y_ref_f, Reference.y_ref_r)),
+    (Safety, (Safety.controller_active,)),
+    (Torque, (Torque.tau_f, Torque.tau_r, Torque.torque_limit)),
+    (
+        Cascade,
+        (
+            Cascade.integrator_f,
+            Cascade.derivative_f,
+            Cascade.valid_f,
+            Cascade.integrator_r,
+            Cascade.derivative_r,
+            Cascade.valid_r,
+        ),
+    ),
+)
+"""The daemon's channels replay reads, and their fields it needs."""
 
 REQUIRED: dict[str, tuple[str, ...]] = {
-    TOPIC_LASER: ("y_f", "psi_f", "y_r", "psi_r"),
-    TOPIC_REFERENCE: ("y_ref_f", "y_ref_r"),
-    TOPIC_STATE: ("controller_active",),
-    TOPIC_TORQUE: ("tau_f", "tau_r", "torque_limit"),
-    TOPIC_CASCADE: (
-        "integrator_f",
-        "derivative_f",
-        "valid_f",
-        "integrator_r",
-        "derivative_r",
-        "valid_r",
-    ),
+    ch.topic: tuple(f.name for f in fields) for ch, fields in _NEEDED
 }
-"""Channel -> the fields replay needs."""
+"""Topic -> the fields replay needs."""
 
-_FLAGS = ("controller_active", "valid_f", "valid_r")
 COLUMNS: dict[str, dict[str, str]] = {
-    t: {f: "bool" if f in _FLAGS else "float" for f in names} for t, names in REQUIRED.items()
+    ch.topic: {f.name: "bool" if f.type == "boolean" else "float" for f in fields}
+    for ch, fields in _NEEDED
 }
 """What :func:`load_replay_log` asks rig.logread.scan_log for: flags as bool, the rest as
 float64 (JSON null: NaN)."""
@@ -236,28 +243,28 @@ def _join(
         t: np.searchsorted(tt, common) for t, tt in times.items()
     }
 
-    def col(topic: str, name: str) -> npt.NDArray[Any]:
-        return columns[topic].values[name][picked[topic]]
+    def col(channel: type[RecordChannel], field: Field) -> npt.NDArray[Any]:
+        return columns[channel.topic].values[field.name][picked[channel.topic]]
 
     return ReplayLog(
         path=str(path),
         t_ns=common,
-        y_f=col(TOPIC_LASER, "y_f"),
-        psi_f=col(TOPIC_LASER, "psi_f"),
-        y_r=col(TOPIC_LASER, "y_r"),
-        psi_r=col(TOPIC_LASER, "psi_r"),
-        y_ref_f=col(TOPIC_REFERENCE, "y_ref_f"),
-        y_ref_r=col(TOPIC_REFERENCE, "y_ref_r"),
-        torque_limit=col(TOPIC_TORQUE, "torque_limit"),
-        enabled=col(TOPIC_STATE, "controller_active"),
-        tau_f=col(TOPIC_TORQUE, "tau_f"),
-        tau_r=col(TOPIC_TORQUE, "tau_r"),
-        integrator_f=col(TOPIC_CASCADE, "integrator_f"),
-        derivative_f=col(TOPIC_CASCADE, "derivative_f"),
-        valid_f=col(TOPIC_CASCADE, "valid_f"),
-        integrator_r=col(TOPIC_CASCADE, "integrator_r"),
-        derivative_r=col(TOPIC_CASCADE, "derivative_r"),
-        valid_r=col(TOPIC_CASCADE, "valid_r"),
+        y_f=col(Laser, Laser.y_f),
+        psi_f=col(Laser, Laser.psi_f),
+        y_r=col(Laser, Laser.y_r),
+        psi_r=col(Laser, Laser.psi_r),
+        y_ref_f=col(Reference, Reference.y_ref_f),
+        y_ref_r=col(Reference, Reference.y_ref_r),
+        torque_limit=col(Torque, Torque.torque_limit),
+        enabled=col(Safety, Safety.controller_active),
+        tau_f=col(Torque, Torque.tau_f),
+        tau_r=col(Torque, Torque.tau_r),
+        integrator_f=col(Cascade, Cascade.integrator_f),
+        derivative_f=col(Cascade, Cascade.derivative_f),
+        valid_f=col(Cascade, Cascade.valid_f),
+        integrator_r=col(Cascade, Cascade.integrator_r),
+        derivative_r=col(Cascade, Cascade.derivative_r),
+        valid_r=col(Cascade, Cascade.valid_r),
         gap_before=gap,
         params=params,
         config=config,
@@ -408,7 +415,7 @@ def _starts_at_reset(
     :func:`_run` would compute for these rows with the log's parameters)."""
     p = log.params
     cols = _inputs(log, 0, end)
-    want = [getattr(log, name)[:end].tolist() for name in _LOGGED_OUTPUTS]
+    want = [a[:end].tolist() for a in _logged_outputs(log)]
     sf, sr = RESET_STATE.front, RESET_STATE.rear
     bridge = step_bridge
     for k, (yf, pf, yr, pr, rf, rr, lim, en, tf, tr, vf, vr, i_f, i_r, d_f, d_r) in enumerate(
@@ -440,20 +447,32 @@ def _same(a: float, b: float) -> bool:
 def _inputs(log: ReplayLog, first: int, end: int) -> list[list[Any]]:
     """The controller's inputs of rows first..end-1 as Python floats and bools:
     y_f, psi_f, y_r, psi_r, y_ref_f, y_ref_r, torque_limit, enabled."""
-    return [getattr(log, name)[first:end].tolist() for name in _INPUTS]
+    columns = (
+        log.y_f,
+        log.psi_f,
+        log.y_r,
+        log.psi_r,
+        log.y_ref_f,
+        log.y_ref_r,
+        log.torque_limit,
+        log.enabled,
+    )
+    return [a[first:end].tolist() for a in columns]
 
 
-_INPUTS = ("y_f", "psi_f", "y_r", "psi_r", "y_ref_f", "y_ref_r", "torque_limit", "enabled")
-_LOGGED_OUTPUTS = (
-    "tau_f",
-    "tau_r",
-    "valid_f",
-    "valid_r",
-    "integrator_f",
-    "integrator_r",
-    "derivative_f",
-    "derivative_r",
-)
+def _logged_outputs(log: ReplayLog) -> tuple[npt.NDArray[Any], ...]:
+    """The logged outputs :func:`_starts_at_reset` compares, in its order: tau_f, tau_r,
+    valid_f, valid_r, integrator_f, integrator_r, derivative_f, derivative_r."""
+    return (
+        log.tau_f,
+        log.tau_r,
+        log.valid_f,
+        log.valid_r,
+        log.integrator_f,
+        log.integrator_r,
+        log.derivative_f,
+        log.derivative_r,
+    )
 
 
 def _run(
@@ -573,13 +592,13 @@ def plot_torques(results: Sequence[tuple[str, ReplayResult]], path: str | Path) 
     log = results[0][1].log
     t = (log.t_ns - log.t_ns[0]) * 1e-9
     fig, axes = plt.subplots(2, 1, sharex=True, figsize=(9, 6))
-    for ax, name, logged, attr in (
-        (axes[0], "tau_f", log.tau_f, "tau_f"),
-        (axes[1], "tau_r", log.tau_r, "tau_r"),
+    for ax, name, logged, bridge in (
+        (axes[0], Torque.tau_f.name, log.tau_f, 0),
+        (axes[1], Torque.tau_r.name, log.tau_r, 1),
     ):
         ax.plot(t, logged, color="k", lw=1.5, label="logged")
         for label, res in results:
-            ax.plot(t, getattr(res, attr), lw=1.0, ls="--", label=label)
+            ax.plot(t, res.tau_r if bridge else res.tau_f, lw=1.0, ls="--", label=label)
         ax.set_ylabel(f"{name} [N m]")
         ax.grid(True, alpha=0.3)
         ax.legend(loc="best", fontsize=8)

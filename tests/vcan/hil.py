@@ -286,8 +286,8 @@ class HilRig:
 
     def __init__(self, settings: HilSettings) -> None:
         from roller_rig.drivers.zenoh_session import ZenohSessionConfig, open_session
-        from roller_rig.rig.daemon.daemon import OperatorConfig
-        from roller_rig.rig.daemon.operator import OperatorClient
+        from roller_rig.rig.daemon.client import OperatorClient
+        from roller_rig.rig.daemon.config import OperatorConfig
 
         self.s = settings
         scale = settings.scale

@@ -75,8 +75,8 @@ def _end(proc: subprocess.Popen[str], name: str) -> str:
 
 def record(work: Path) -> Path:
     """Run the scenario; return the recording's path (inside ``work``)."""
-    from roller_rig.rig.daemon.daemon import load_operator_config
-    from roller_rig.rig.daemon.operator import OperatorClient
+    from roller_rig.rig.daemon.client import OperatorClient
+    from roller_rig.rig.daemon.config import load_operator_config
 
     bus_port, op_port, cmd_port = _free_port(), _free_port(), _free_port()
     channel = f"replay{uuid.uuid4().hex[:8]}"

@@ -1,0 +1,108 @@
+"""The operator's side of the daemon's zenoh interface (docs/operator.md), used by
+``rig ctl``, the demo and the tests: find the daemon, send commands, read the status,
+subscribe to telemetry. The key expressions and payloads are those of
+rig/daemon/operator.py.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable, Mapping
+from typing import Any
+
+from roller_rig.drivers.zenoh_session import ZenohSessionConfig, open_session
+from roller_rig.rig.daemon.config import OperatorConfig
+from roller_rig.rig.daemon.operator import COMMANDS
+from roller_rig.rig.errors import OperationError
+
+
+class OperatorClient:
+    """The operator's side: find the daemon, send commands, read the status.
+
+    config: the daemon's ``[operator]`` table; its zenoh endpoints are mirrored (the
+    client connects to what the daemon listens on) unless ``connect`` is given.
+    """
+
+    def __init__(self, config: OperatorConfig, connect: tuple[str, ...] = ()) -> None:
+        self.cfg = config
+        z = config.zenoh.mirrored()
+        if connect:
+            z = ZenohSessionConfig(
+                mode=z.mode,
+                listen=(),
+                connect=connect,
+                multicast_scouting=z.multicast_scouting,
+                gossip_scouting=z.gossip_scouting,
+            )
+        self.zenoh = z
+        self.session: Any = open_session(z)
+
+    def close(self) -> None:
+        """Close the session (always, in ``finally``)."""
+        session, self.session = self.session, None
+        if session is not None:
+            session.close()
+
+    def __enter__(self) -> OperatorClient:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def _no_daemon(self, key: str, wait_s: float) -> OperationError:
+        return OperationError(
+            f"no rig daemon answering on {key} within {wait_s:g} s "
+            f"(connecting to {', '.join(self.zenoh.connect) or 'nothing'}; is `rig run` up?)"
+        )
+
+    def wait_for_daemon(self, wait_s: float = 2.0) -> None:
+        """Wait until the daemon's liveliness token is visible; OperationError if not."""
+        key = self.cfg.key("alive")
+        deadline = time.monotonic() + wait_s
+        while True:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise self._no_daemon(key, wait_s)
+            for reply in self.session.liveliness().get(key, timeout=min(left, 0.5)):
+                if reply.ok is not None:
+                    return
+            time.sleep(min(0.05, max(0.0, deadline - time.monotonic())))
+
+    def _get(self, key: str, payload: str, timeout_s: float) -> dict[str, Any]:
+        for reply in self.session.get(key, payload=payload, timeout=timeout_s):
+            if reply.ok is not None:
+                doc = json.loads(reply.ok.payload.to_string())
+                if not isinstance(doc, dict):
+                    raise OperationError(f"{key}: unexpected answer {doc!r}")
+                return doc
+            raise OperationError(f"{key}: error reply: {reply.err.payload.to_string()}")
+        raise self._no_daemon(key, timeout_s)
+
+    def command(
+        self, name: str, arguments: Mapping[str, Any] | None = None, wait_s: float = 2.0
+    ) -> dict[str, Any]:
+        """Send command ``name`` (see :data:`COMMANDS`) and return the daemon's answer
+        (keys: command, accepted, reason, state, ...). OperationError if no daemon
+        answers within ``wait_s`` [s] (plus the daemon's command timeout)."""
+        if name not in COMMANDS:
+            raise OperationError(f"unknown command {name!r}; known: {', '.join(COMMANDS)}")
+        self.wait_for_daemon(wait_s)
+        return self._get(
+            self.cfg.key(f"cmd/{name}"),
+            json.dumps(dict(arguments or {})),
+            wait_s + self.cfg.command_timeout_s,
+        )
+
+    def status(self, wait_s: float = 2.0) -> dict[str, Any]:
+        """The daemon's status document."""
+        self.wait_for_daemon(wait_s)
+        return self._get(self.cfg.key("status"), "", wait_s)
+
+    def subscribe(self, suffix: str, callback: Callable[[dict[str, Any]], None]) -> Any:
+        """Subscribe to ``P/<suffix>`` (e.g. "telemetry/state") with a JSON callback."""
+
+        def on_sample(sample: Any) -> None:
+            callback(json.loads(sample.payload.to_string()))
+
+        return self.session.declare_subscriber(self.cfg.key(suffix), on_sample)

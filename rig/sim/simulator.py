@@ -20,7 +20,8 @@ Recording: like the daemon, the simulator records to MCAP (:class:`rig.recorder.
 config/plant-sim.toml over them): the true model state, the applied torques, the
 lasers as sent, its loop timing, fault events and every raw CAN frame in and out (a
 frame tap on :class:`drivers.can_plant.PlantCanInterface`). The loop only pushes tuples
-(``Recorder.push`` never blocks); docs/plant-sim.md lists the channels.
+(``Recorder.push`` never blocks); the channels and their row builders are declared in
+rig/sim/channels.py (docs/plant-sim.md lists them).
 
 Time: ``t`` is the loop's time (deadline index times the period, so it jumps over
 skipped deadlines). The simulated time advances by exactly one nominal period per

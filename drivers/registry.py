@@ -17,7 +17,7 @@ import can
 import can.interfaces
 
 from roller_rig.drivers.zenoh_session import ZenohSessionConfig
-from roller_rig.rig.config import CONFIG_DIR, bounded, from_table, load_toml
+from roller_rig.rig.config import CONFIG_DIR, bounded, config_file, from_table, load_toml
 from roller_rig.rig.errors import ConfigError, InitializationError
 
 DEFAULT_BUS_TOML = CONFIG_DIR / "bus.toml"
@@ -48,7 +48,8 @@ class BusConfig:
     channel: "vcan0"/"can0" for socketcan, any name for virtual and zenoh.
     fd: use CAN FD frames. bitrate / data_bitrate: nominal and FD data-phase rates
     [bit/s] (passed to adapters that set them; socketcan takes them from `ip link`).
-    dbc: the protocol file, relative to config/ unless absolute.
+    dbc: the protocol file, relative to the folder of the bus file unless absolute
+    (:func:`bus_config_from_table`; a BusConfig built in code: the package's config/).
     zenoh: the zenoh session of the controller side (the plant side mirrors it).
     """
 
@@ -74,13 +75,20 @@ class BusConfig:
 
     @property
     def dbc_path(self) -> Path:
-        """The DBC file as a path."""
-        p = Path(self.dbc)
-        return p if p.is_absolute() else CONFIG_DIR / p
+        """The DBC file as a path (a missing file is a ConfigError)."""
+        return config_file(self.dbc, DEFAULT_BUS_TOML, "[bus] dbc")
 
     def for_plant(self) -> BusConfig:
         """The plant simulator's side of the same bus: zenoh endpoints mirrored."""
         return dataclasses.replace(self, zenoh=self.zenoh.mirrored())
+
+
+def bus_config_from_table(table: Any, source: Path, where: str) -> BusConfig:
+    """The BusConfig of a ``[bus]`` table read from file ``source``: its ``dbc`` made
+    absolute, relative to the folder of ``source``. ``where`` names the file and table
+    for error messages."""
+    cfg = from_table(BusConfig, table, where)
+    return dataclasses.replace(cfg, dbc=str(config_file(cfg.dbc, source, "[bus] dbc")))
 
 
 def load_bus_config(path: str | Path | None = None, table: str = "bus") -> BusConfig:
@@ -89,7 +97,7 @@ def load_bus_config(path: str | Path | None = None, table: str = "bus") -> BusCo
     doc = load_toml(p)
     if table not in doc:
         raise ConfigError(f"{p}: missing table [{table}]")
-    return from_table(BusConfig, doc[table], f"{p} [{table}]")
+    return bus_config_from_table(doc[table], p, f"{p} [{table}]")
 
 
 def open_bus(cfg: BusConfig, can_filters: Any = None, **extra: Any) -> can.BusABC:

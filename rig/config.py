@@ -28,6 +28,23 @@ CONFIG_DIR = Path(str(importlib.resources.files(roller_rig.config)))
 ``roller_rig.config``, the repository's config/ folder)."""
 
 
+def config_file(value: str | Path, source: str | Path, key: str) -> Path:
+    """The file that key ``key`` of configuration file ``source`` names.
+
+    An absolute ``value`` is taken as it is; a relative one (``~`` expanded first) is
+    relative to the folder of ``source``, so a configuration folder can be copied
+    anywhere (e.g. /etc/roller-rig) and its files keep naming each other. ``key`` is how
+    the error names the key, e.g. ``"[files] loop"``. A file that does not exist is a
+    :class:`ConfigError` naming ``source``, the key and the resolved path.
+    """
+    p = Path(value).expanduser()
+    if not p.is_absolute():
+        p = Path(source).parent / p
+    if not p.is_file():
+        raise ConfigError(f"{source}: {key} = {str(value)!r}: {p}: file not found")
+    return p
+
+
 def bounded(
     *,
     gt: float | None = None,

@@ -52,9 +52,16 @@ from roller_rig.control.cascade import (
 from roller_rig.drivers.can_link import BusFactory
 from roller_rig.drivers.can_rig import RigCanInterface, RigHealth
 from roller_rig.drivers.codec import Codec
-from roller_rig.drivers.registry import BusConfig
+from roller_rig.drivers.registry import BusConfig, bus_config_from_table
 from roller_rig.drivers.zenoh_session import ZenohSessionConfig
-from roller_rig.rig.config import CONFIG_DIR, apply_overrides, bounded, from_table, load_toml
+from roller_rig.rig.config import (
+    CONFIG_DIR,
+    apply_overrides,
+    bounded,
+    config_file,
+    from_table,
+    load_toml,
+)
 from roller_rig.rig.daemon.safety import (
     RecentCount,
     Request,
@@ -118,7 +125,8 @@ NO_MEASUREMENT = LaserMeasurement(_NAN, _NAN, _NAN, _NAN)
 # ---------------------------------------------------------------------------- config
 @dataclass(frozen=True, slots=True)
 class FilesConfig:
-    """``[files]``: the component configuration files, relative to config/ unless absolute."""
+    """``[files]``: the component configuration files, relative to the folder of the
+    rig.toml that names them unless absolute."""
 
     loop: str = bounded(default="loop.toml")
     safety: str = bounded(default="safety.toml")
@@ -126,10 +134,10 @@ class FilesConfig:
     bus: str = bounded(default="bus.toml")
     recorder: str = bounded(default="recorder.toml")
 
-    def path(self, key: str, base: Path = CONFIG_DIR) -> Path:
-        """The file of component ``key`` (a field name) as a path."""
-        p = Path(getattr(self, key))
-        return p if p.is_absolute() else base / p
+    def path(self, key: str, source: Path = DEFAULT_RIG_TOML) -> Path:
+        """The file of component ``key`` (a field name) named in rig.toml ``source``
+        (:func:`rig.config.config_file`: a missing file is a ConfigError)."""
+        return config_file(getattr(self, key), source, f"[files] {key}")
 
 
 @dataclass(frozen=True, slots=True)
@@ -266,7 +274,7 @@ def load_rig_config(path: str | Path | None = None, overrides: Sequence[str] = (
     comp: dict[str, Any] = {}
     sources: dict[str, str] = {}
     for section, key in COMPONENT_SECTIONS.items():
-        fp = files.path(key)
+        fp = files.path(key, p)
         cdoc = load_toml(fp)
         if section not in cdoc:
             raise ConfigError(f"{fp}: missing table [{section}]")
@@ -280,7 +288,7 @@ def load_rig_config(path: str | Path | None = None, overrides: Sequence[str] = (
     loop = loop_config_from_doc(comp, src("loop"))
     safety = safety_config_from_doc(comp, src("safety"))
     controller = params_from_document({"controller": comp["controller"]}, sources["controller"])
-    bus = from_table(BusConfig, comp["bus"], src("bus"))
+    bus = bus_config_from_table(comp["bus"], Path(sources["bus"]), src("bus"))
     recorder = from_table(RecorderConfig, comp["recorder"], src("recorder"))
     if not math.isclose(controller.f_s, loop.rate_hz, rel_tol=1e-9):
         raise ConfigError(

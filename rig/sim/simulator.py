@@ -56,13 +56,20 @@ from roller_rig.drivers.can_link import BusFactory, error_frame
 from roller_rig.drivers.can_plant import TX_FRAMES, PlantCanInterface
 from roller_rig.drivers.can_rig import WHEELS, ConverterState, LaserState, PlantState, RollerState
 from roller_rig.drivers.codec import Codec
-from roller_rig.drivers.registry import DEFAULT_BUS_TOML, BusConfig
+from roller_rig.drivers.registry import DEFAULT_BUS_TOML, BusConfig, bus_config_from_table
 from roller_rig.drivers.zenoh_session import ZenohSessionConfig, open_session
 from roller_rig.plant.integrate import Ros2
 from roller_rig.plant.linear import STATE_NAMES
 from roller_rig.plant.nonlinear import make_rhs
 from roller_rig.plant.params import PlantParams, load_plant_params
-from roller_rig.rig.config import CONFIG_DIR, apply_overrides, bounded, from_table, load_toml
+from roller_rig.rig.config import (
+    CONFIG_DIR,
+    apply_overrides,
+    bounded,
+    config_file,
+    from_table,
+    load_toml,
+)
 from roller_rig.rig.errors import ConfigError, InitializationError, RigError
 from roller_rig.rig.recording.recorder import (
     Field,
@@ -196,7 +203,9 @@ class CommandConfig:
 class PlantSimConfig:
     """The ``[plant_sim]`` table of config/plant-sim.toml.
 
-    plant: the plant parameter file (relative to config/ unless absolute).
+    plant: the plant parameter file, relative to the folder of the plant-sim.toml that
+    names it unless absolute (:func:`load_setup` makes it absolute; a PlantSimConfig
+    built in code: the package's config/).
     n_sub: integrator sub-steps per period. degraded_hold_s: PLANT_STATUS shows DEGRADED
     for this long after an overrun [s]. report_interval_s: how often ``rig plant``
     prints its timing report and warnings [s].
@@ -213,14 +222,15 @@ class PlantSimConfig:
 
     @property
     def plant_path(self) -> Path:
-        p = Path(self.plant)
-        return p if p.is_absolute() else CONFIG_DIR / p
+        """The plant parameter file as a path (a missing file is a ConfigError)."""
+        return config_file(self.plant, DEFAULT_PLANT_SIM_TOML, "[plant_sim] plant")
 
 
 @dataclass(frozen=True, slots=True)
 class PlantFilesConfig:
     """``[files]`` of config/plant-sim.toml: other configuration files the plant reads,
-    relative to config/ unless absolute (as rig.toml's ``[files]`` for the daemon).
+    relative to the folder of the plant-sim.toml that names them unless absolute (as
+    rig.toml's ``[files]`` for the daemon).
 
     recorder: the shared recorder settings (table ``[recorder]``); the keys of
     plant-sim.toml's own ``[recorder]`` table replace that file's.
@@ -228,10 +238,10 @@ class PlantFilesConfig:
 
     recorder: str = bounded(default="recorder.toml")
 
-    def path(self, key: str, base: Path = CONFIG_DIR) -> Path:
-        """The file of ``key`` (a field name) as a path."""
-        p = Path(getattr(self, key))
-        return p if p.is_absolute() else base / p
+    def path(self, key: str, source: Path = DEFAULT_PLANT_SIM_TOML) -> Path:
+        """The file of ``key`` (a field name) named in plant-sim.toml ``source``
+        (:func:`rig.config.config_file`: a missing file is a ConfigError)."""
+        return config_file(getattr(self, key), source, f"[files] {key}")
 
 
 @dataclass(frozen=True, slots=True)
@@ -306,7 +316,7 @@ def load_setup(
     own_rec = doc.get("recorder", {})
     # the plant's own [recorder] keys, checked against their own file first
     from_table(RecorderConfig, own_rec, f"{p} [recorder]")
-    rp = files.path("recorder")
+    rp = files.path("recorder", p)
     rec_doc = load_toml(rp)
     if "recorder" not in rec_doc or not isinstance(rec_doc["recorder"], dict):
         raise ConfigError(f"{rp}: missing table [recorder]")
@@ -323,8 +333,9 @@ def load_setup(
     doc = apply_overrides(doc, [o for o in overrides if not o.strip().startswith("files.")])
     where = f"{p}{mark}"
     sim = from_table(PlantSimConfig, doc["plant_sim"], f"{where} [plant_sim]")
+    sim = dataclasses.replace(sim, plant=str(config_file(sim.plant, p, "[plant_sim] plant")))
     loop = loop_config_from_doc(doc, f"{where} [loop]")
-    bus = from_table(BusConfig, doc["bus"], f"{bp} [bus]").for_plant()
+    bus = bus_config_from_table(doc["bus"], bp, f"{bp} [bus]").for_plant()
     recorder = from_table(
         RecorderConfig, doc["recorder"], f"{rp} [recorder] with {p} [recorder]{mark}"
     )

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import importlib.metadata
 import os
 import pkgutil
 import sys
@@ -25,6 +26,18 @@ from roller_rig.rig.errors import RigError
 # 12 x 12, and OpenBLAS's worker threads (one per CPU) only compete with the real-time
 # loops of `rig run` and `rig plant` for the two cores. An explicit setting wins.
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+
+DISTRIBUTION = "roller-rig"
+"""The name of the installed distribution whose metadata ``rig --version`` prints."""
+
+
+def version() -> str:
+    """The installed distribution's version (its metadata), or a note that there is none."""
+    try:
+        return importlib.metadata.version(DISTRIBUTION)
+    except importlib.metadata.PackageNotFoundError:
+        return f"unknown ({DISTRIBUTION} is not installed)"
 
 
 def _command_modules() -> dict[str, str]:
@@ -43,6 +56,10 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict[str, ModuleType]]:
         description="Roller-rig HIL controller for the DLR 1:5 Experimental Running Gear.",
     )
     parser.add_argument("--debug", action="store_true", help="show tracebacks on errors")
+    parser.add_argument(
+        "--version", action="version", version=f"%(prog)s {version()}",
+        help="print the installed version and exit",
+    )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     modules: dict[str, ModuleType] = {}
     for name, modname in _command_modules().items():

@@ -1,9 +1,9 @@
-"""Does CPU work in another process, on the other CPU, delay the RT loop? (issue 6)
+"""Does CPU work in another process, on the other CPU, delay the RT loop?
 
     .venv/bin/python bench/bench_cross_cpu.py [--repeat 5] [--seconds 6] [--burn-us 300]
         [--every-ms 2] [--loop-cpu 1]
 
-The loop of bench_recorder_lateness (rig.loop.Loop, SCHED_FIFO 80 on ``--loop-cpu``,
+The loop of bench_recorder_lateness (rig.runtime.loop.Loop, SCHED_FIFO 80 on ``--loop-cpu``,
 mlockall, about 20 us of work a cycle, nothing recorded) runs in three conditions,
 alternating ``--repeat`` times:
 

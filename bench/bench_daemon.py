@@ -3,7 +3,7 @@
 1. One control step, decode -> controller -> encode, as the daemon does it: the E2E
    check and decode of LASER_F and LASER_R, the cascade step of both bridges, the E2E
    protect and encode of TORQUE_CMD. Median and p99 over single timed steps [us]
-   (target 30 us, issue 5). Also the daemon's whole ``update`` (handoffs, watchdog
+   (target 30 us). Also the daemon's whole ``update`` (handoffs, watchdog
    inputs, safety step, controller, recording pushes) and a full read+update+write cycle
    over python-can's virtual bus with recording on, for the loop budget.
 2. Latency, with the daemon's real loop at ``--rate`` on its own thread for

@@ -1,6 +1,6 @@
 """Benchmark of the fixed-rate loop: lateness, overruns and period at 1 kHz.
 
-Runs :class:`rig.loop.Loop` for ``--duration`` seconds (default 60) with about
+Runs :class:`rig.runtime.loop.Loop` for ``--duration`` seconds (default 60) with about
 ``--work-us`` microseconds (default 50) of dummy computation per cycle, split over
 read, update and write, and reports lateness p50/p99/max, overruns, skipped deadlines,
 period statistics and the phase times over the whole run, as a table and as JSON.

@@ -1,4 +1,4 @@
-"""Benchmarks of the plant models (issue 2 and 3 targets; medians over repeats).
+"""Benchmarks of the plant models against their speed targets (medians over repeats).
 
     .venv/bin/python bench/bench_models.py [--repeat 7]
 

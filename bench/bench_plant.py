@@ -1,7 +1,7 @@
 """Benchmark of the plant simulator: cost per cycle and overruns at 1 kHz.
 
-Runs :class:`rig.plant_sim.PlantSimulator` in the project's fixed-rate loop
-(:class:`rig.loop.Loop`, config/plant-sim.toml ``[loop]``, 1 kHz) for ``--duration``
+Runs :class:`rig.sim.simulator.PlantSimulator` in the project's fixed-rate loop
+(:class:`rig.runtime.loop.Loop`, config/plant-sim.toml ``[loop]``, 1 kHz) for ``--duration``
 seconds (default 20). A controller-side :class:`drivers.can_rig.RigCanInterface` on the
 same bus sends a torque command every cycle (a 2 Hz sine of 2 N m, so the converters and
 the creep forces are exercised) and drains the plant's frames: in this process on the
@@ -131,7 +131,7 @@ def _controller_child(table: dict[str, Any], seconds: float, ready: Any, stop: A
         loop.request_stop()
         th.join()
     finally:
-        ctrl.cleanup()  # closes the zenoh session (facts.md: or the process hangs)
+        ctrl.cleanup()  # closes the zenoh session: an open one hangs the process at exit
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -192,7 +192,7 @@ def main(argv: list[str] | None = None) -> int:
     sim = PlantSimulator(setup)
     n = int(args.duration * setup.loop.rate_hz) + 10
     child = None
-    ctx = multiprocessing.get_context("spawn")  # facts.md: never fork after zenoh.open
+    ctx = multiprocessing.get_context("spawn")  # zenoh's threads do not survive a fork: spawn
     stop = ctx.Event()
     if args.bus == "virtual":
         ctrl: RigCanInterface | None = RigCanInterface(ctrl_cfg, sim.iface.codec)

@@ -257,7 +257,7 @@ class E2EReceiver:
         A timeout counts (``timeout``, an E2E error) only once the frame has been
         received since :meth:`reset`: a frame that has not arrived yet (the plant still
         starting, the link not up) is stale, but its absence is for the watchdogs on
-        missing frames and heartbeats (rig/safety.py), not an end-to-end failure; at
+        missing frames and heartbeats (rig/daemon/safety.py), not an end-to-end failure; at
         start-up every consumed frame would otherwise count one.
         """
         if t - self.last_ok_t > self.timeout:

@@ -1,8 +1,8 @@
-"""Closed loop across two processes over zenoh on loopback (issue 4, section 4).
+"""Closed loop across two processes over zenoh on loopback.
 
 The plant simulator runs as ``rig plant`` in a subprocess; this process runs the
 controller: control/cascade.py ``step`` with the gains of config/control.toml, through
-drivers/can_rig.py ``RigCanInterface`` and rig/loop.py at 1 kHz (RIG_CLOSED_LOOP_HZ
+drivers/can_rig.py ``RigCanInterface`` and rig/runtime/loop.py at 1 kHz (RIG_CLOSED_LOOP_HZ
 lowers the rate on a loaded machine; the controller's f_s follows it). The reference
 steps by 2 mm on both bridges; both lateral displacements must be within 5 % of the
 step from 1 s after it on. Then a fault sent over the plant's zenoh command session

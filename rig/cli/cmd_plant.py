@@ -14,7 +14,6 @@ from typing import Any
 NAME = "plant"
 HELP = "run the nonlinear plant model in real time on the rig's CAN protocol (simulated rig)"
 
-"""Start of the line that names the recording file (rig/demo.py looks for it)."""
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -22,7 +22,7 @@ deadline is the first one still in the future, and the number skipped is counted
 A cycle that ends exactly at the next deadline is not an overrun.
 
 The loop allocates nothing per cycle beyond the ints and floats Python must create:
-statistics go into the preallocated ring buffers of :class:`rig.loopstats.LoopStats`.
+statistics go into the preallocated ring buffers of :class:`rig.runtime.stats.LoopStats`.
 """
 
 from __future__ import annotations
@@ -127,7 +127,7 @@ class Loop:
     def run(self) -> LoopResult:
         """Run cycles until stopped or ``max_cycles`` is reached; blocks.
 
-        Applies the real-time options first (in this thread; see :mod:`rig.rt`), then
+        Applies the real-time options first (in this thread; see :mod:`rig.runtime.rt`), then
         freezes the collector and sets the GIL switch interval as configured, and
         restores both when it returns. Exceptions from the cycle propagate (after the
         restore): the cycle is expected to report errors as status, not raise.

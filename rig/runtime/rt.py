@@ -12,7 +12,7 @@ unit's ``LimitRTPRIO``/``LimitMEMLOCK``). The caller prints or publishes them.
 
 Scheduling policy, affinity and timer slack apply to the *calling thread* on Linux
 (pid 0 is the calling thread), so call :func:`apply_realtime` from the thread that
-runs the loop; :meth:`rig.loop.Loop.run` does so. mlockall is process-wide.
+runs the loop; :meth:`rig.runtime.loop.Loop.run` does so. mlockall is process-wide.
 
 :func:`gc_paused` freezes the objects that exist when the loop starts
 (``gc.freeze``) and disables the cyclic collector while the loop runs; it restores

@@ -15,7 +15,6 @@ NAME = "plant"
 HELP = "run the nonlinear plant model in real time on the rig's CAN protocol (simulated rig)"
 
 
-
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--config",

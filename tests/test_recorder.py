@@ -34,13 +34,12 @@ from roller_rig.rig.recording.recorder import (
     load_recorder_config,
 )
 
-T0 = 1_700_000_000_000_000_000  # a wall-clock-like log time [ns]
+T0 = time.monotonic_ns()  # the producers' clock [ns]
 
 
-@pytest.fixture(params=["process", "thread"])
-def writer(request: pytest.FixtureRequest) -> str:
-    """Every behaviour holds with the writer process (the default) and the writer thread."""
-    return str(request.param)
+def _offset(path: Path) -> int:
+    """The recording's epoch offset: log time = pushed monotonic time + offset."""
+    return logread.epoch_offset_ns(logread.read_info(path).metadata)
 
 
 def _wait(pred: object, timeout_s: float = 5.0) -> None:
@@ -51,8 +50,8 @@ def _wait(pred: object, timeout_s: float = 5.0) -> None:
         time.sleep(0.005)
 
 
-def test_record_channel_round_trip(tmp_path: Path, writer: str) -> None:
-    rec = Recorder(RecorderConfig(writer=writer, chunk_size=2048))
+def test_record_channel_round_trip(tmp_path: Path) -> None:
+    rec = Recorder(RecorderConfig(chunk_size=2048))
     cid = rec.register_channel(
         "/control/laser",
         "rig.Laser",
@@ -75,7 +74,8 @@ def test_record_channel_round_trip(tmp_path: Path, writer: str) -> None:
     assert status.written == 500 and status.dropped == 0 and status.durable == 500
 
     got = list(logread.iter_messages(path, "/control/laser"))
-    assert [m.log_time_ns for m in got] == [t for t, _ in sent]
+    off = _offset(path)
+    assert [m.log_time_ns - off for m in got] == [t for t, _ in sent]
     assert [tuple(m.data[k] for k in ("y_f", "n", "sat", "mode")) for m in got] == [
         v for _, v in sent
     ]
@@ -103,15 +103,15 @@ def test_record_channel_round_trip(tmp_path: Path, writer: str) -> None:
         # the mcap library's indexed reader (what viewers use) finds every message
         # through the chunk indexes, without message indexes
         seen = [m.log_time for _, _, m in reader.iter_messages(topics=["/control/laser"])]
-        assert seen == [t for t, _ in sent]
+        assert seen == [t + off for t, _ in sent]
     arrays = logread.load_topic(path, "/control/laser")
     assert arrays["t_ns"].dtype.kind == "i" and arrays["n"].dtype.kind == "i"
     assert arrays["sat"].dtype == bool and arrays["y_f"].dtype.kind == "f"
     assert arrays["y_f"][3] == pytest.approx(3e-4 - 0.01)
 
 
-def test_non_finite_numbers_become_null_and_nan(tmp_path: Path, writer: str) -> None:
-    rec = Recorder(RecorderConfig(writer=writer))
+def test_non_finite_numbers_become_null_and_nan(tmp_path: Path) -> None:
+    rec = Recorder(RecorderConfig())
     cid = rec.register_channel("/x", "t.X", ["a", "b"])
     path = tmp_path / "n.mcap"
     rec.start(path)
@@ -124,8 +124,8 @@ def test_non_finite_numbers_become_null_and_nan(tmp_path: Path, writer: str) -> 
     assert math.isnan(arr["a"][0]) and math.isnan(arr["b"][1]) and arr["b"][0] == 1.0
 
 
-def test_frame_channel_round_trip(tmp_path: Path, writer: str) -> None:
-    rec = Recorder(RecorderConfig(writer=writer))
+def test_frame_channel_round_trip(tmp_path: Path) -> None:
+    rec = Recorder(RecorderConfig())
     rx = rec.register_frame_channel("/can/rx", bus="vcan0", direction="rx")
     tx = rec.register_frame_channel("/can/tx", bus="vcan0", direction="tx")
     path = tmp_path / "f.mcap"
@@ -139,16 +139,17 @@ def test_frame_channel_round_trip(tmp_path: Path, writer: str) -> None:
     rec.push_frame(rx, T0 + 9, 0x4, False, False, True, 8, bytes(8))
     rec.stop()
     frames = list(logread.iter_frames(path))
+    t0 = T0 + _offset(path)  # the log time of T0: Unix epoch
     assert [(f.topic, f.t_ns, f.can_id, f.data) for f in frames] == [
-        ("/can/rx", T0 + 5, 0x123, b"\x01\x02\x03\x04"),
-        ("/can/tx", T0 + 7, 0x1ABCDEF0, bytes(range(12))),
-        ("/can/rx", T0 + 9, 0x4, bytes(8)),
+        ("/can/rx", t0 + 5, 0x123, b"\x01\x02\x03\x04"),
+        ("/can/tx", t0 + 7, 0x1ABCDEF0, bytes(range(12))),
+        ("/can/rx", t0 + 9, 0x4, bytes(8)),
     ]
     assert (frames[1].is_fd, frames[1].is_extended, frames[1].bitrate_switch) == (True,) * 3
     assert frames[1].direction == "tx" and frames[0].bus == "vcan0"
     assert frames[2].is_error and not frames[0].is_error
     raw = next(iter(logread.iter_messages(path, "/can/rx"))).data
-    assert raw["timestamp"] == {"sec": T0 // 10**9, "nsec": 5}
+    assert raw["timestamp"] == {"sec": (t0 + 5) // 10**9, "nsec": (t0 + 5) % 10**9}
     assert raw["data"] == "AQIDBA==" and raw["data_hex"] == "01020304"
     info = logread.read_info(path)
     assert [c.schema_name for c in info.channels][:2] == [CAN_FRAME_SCHEMA] * 2
@@ -159,10 +160,10 @@ def test_frame_channel_round_trip(tmp_path: Path, writer: str) -> None:
     assert info.channels[0].message_encoding == "json"
 
 
-def test_dbc_and_config_travel_inside_the_file(tmp_path: Path, writer: str) -> None:
+def test_dbc_and_config_travel_inside_the_file(tmp_path: Path) -> None:
     dbc = 'VERSION ""\n\nBO_ 256 Laser: 8 Sensor\n'
     config = {"controller": {"kp": 1.5, "modes": ["a", "b"]}, "rate_hz": 1000}
-    rec = Recorder(RecorderConfig(writer=writer), dbc_text=dbc, resolved_config=config)
+    rec = Recorder(RecorderConfig(), dbc_text=dbc, resolved_config=config)
     cid = rec.register_channel("/x", "t.X", ["a"])
     path = tmp_path / "a.mcap"
     rec.start(path, tag="bench")
@@ -176,9 +177,9 @@ def test_dbc_and_config_travel_inside_the_file(tmp_path: Path, writer: str) -> N
     assert info.complete and info.drops == 0
 
 
-def test_full_queue_counts_every_drop(tmp_path: Path, writer: str) -> None:
+def test_full_queue_counts_every_drop(tmp_path: Path) -> None:
     # A 16-slot queue and a burst of pushes the writer cannot keep up with.
-    rec = Recorder(RecorderConfig(writer=writer, queue_capacity=16, poll_interval_s=0.05))
+    rec = Recorder(RecorderConfig(queue_capacity=16, poll_interval_s=0.05))
     a = rec.register_channel("/a", "t.A", ["x", "y"])
     f = rec.register_frame_channel("/can/rx")
     path = tmp_path / "d.mcap"
@@ -203,15 +204,15 @@ def test_full_queue_counts_every_drop(tmp_path: Path, writer: str) -> None:
     assert info.metadata[SUMMARY_METADATA]["dropped"] == str(status.dropped)
 
 
-def test_invalid_messages_are_counted_not_fatal(tmp_path: Path, writer: str) -> None:
-    rec = Recorder(RecorderConfig(writer=writer))
+def test_invalid_messages_are_counted_not_fatal(tmp_path: Path) -> None:
+    rec = Recorder(RecorderConfig())
     cid = rec.register_channel("/x", "t.X", ["a", "b"])
     path = tmp_path / "i.mcap"
     rec.start(path)
     assert rec.push(cid, T0, (1.0,))  # wrong arity: found by the writer, not the caller
     assert rec.push(99, T0, (1.0, 2.0))  # unknown channel
     assert rec.push(cid, T0 + 1, (object(), 2.0))  # not JSON serialisable
-    assert rec.push(cid, -1, (1.0, 2.0))  # negative time stamp
+    assert rec.push(cid, -(2**62), (1.0, 2.0))  # a time stamp before 1970 in the log
     assert rec.push(cid, 1.5, (1.0, 2.0))  # type: ignore[arg-type]  # float time stamp
     assert rec.push(cid, T0 + 2, (1.0, 2.0))
     status = rec.stop()
@@ -224,9 +225,9 @@ _CHILD = textwrap.dedent(
     """
     import sys, time
     from roller_rig.rig.recording.recorder import Field, Recorder, RecorderConfig
-    path, mode, n, writer = sys.argv[1], sys.argv[2], int(sys.argv[3]), sys.argv[4]
+    path, mode, n = sys.argv[1], sys.argv[2], int(sys.argv[3])
     rec = Recorder(RecorderConfig(chunk_size=4096, flush_interval_s=60.0,
-                                  status_interval_s=60.0, writer=writer))
+                                  status_interval_s=60.0))
     cid = rec.register_channel("/seq", "test.Seq", [Field("i", "integer"), "x"])
     rec.start(path)
     if mode == "idle":
@@ -250,13 +251,11 @@ _CHILD = textwrap.dedent(
 )
 
 
-def _run_child_and_kill(
-    path: Path, mode: str, n: int, min_durable: int, writer: str, group: bool = True
-) -> int:
+def _run_child_and_kill(path: Path, mode: str, n: int, min_durable: int, group: bool = True) -> int:
     """Run a recording child, SIGKILL it (``group``: with its writer process) once it
     reports ``min_durable`` messages durable; returns the last durable count it printed."""
     proc = subprocess.Popen(
-        [sys.executable, "-c", _CHILD, str(path), mode, str(n), writer],
+        [sys.executable, "-c", _CHILD, str(path), mode, str(n)],
         stdout=subprocess.PIPE,
         text=True,
         start_new_session=True,
@@ -279,12 +278,12 @@ def _run_child_and_kill(
     return durable
 
 
-def test_sigkill_loses_at_most_the_open_chunk(tmp_path: Path, writer: str) -> None:
+def test_sigkill_loses_at_most_the_open_chunk(tmp_path: Path) -> None:
     """SIGKILL of the recording process and its writer (systemd's stop after its
     timeout, the OOM killer of the whole group): the file reads up to its last chunk."""
     path = tmp_path / "killed.mcap"
     n = 3000
-    durable = _run_child_and_kill(path, "idle", n, 0, writer)
+    durable = _run_child_and_kill(path, "idle", n, 0)
     info = logread.read_info(path)
     assert not info.complete and info.truncated_reason
     arr = logread.load_topic(path, "/seq")
@@ -292,14 +291,15 @@ def test_sigkill_loses_at_most_the_open_chunk(tmp_path: Path, writer: str) -> No
     # exactly the messages in closed chunks are there, in order, with their times
     assert got == durable > 0
     assert list(arr["i"]) == list(range(got))
-    assert list(arr["t_ns"]) == [(i + 1) * 1000 for i in range(got)]
+    off = _offset(path)
+    assert list(arr["t_ns"]) == [(i + 1) * 1000 + off for i in range(got)]
     # and what is lost fits in one chunk: 4096 B of records of at least 31 + 16 B
     assert 0 <= n - got <= 4096 // (31 + 16) + 1
 
 
-def test_sigkill_while_pushing_leaves_a_readable_prefix(tmp_path: Path, writer: str) -> None:
+def test_sigkill_while_pushing_leaves_a_readable_prefix(tmp_path: Path) -> None:
     path = tmp_path / "busy.mcap"
-    durable = _run_child_and_kill(path, "busy", 0, 2000, writer)
+    durable = _run_child_and_kill(path, "busy", 0, 2000)
     arr = logread.load_topic(path, "/seq")
     got = len(arr["i"])
     assert got >= durable >= 2000
@@ -311,7 +311,7 @@ def test_writer_process_finishes_the_file_of_a_killed_daemon(tmp_path: Path) -> 
     close, writes everything it had received and the footer, and exits."""
     path = tmp_path / "orphan.mcap"
     n = 3000
-    _run_child_and_kill(path, "idle", n, 0, "process", group=False)
+    _run_child_and_kill(path, "idle", n, 0, group=False)
     _wait(lambda: logread.read_info(path).complete, timeout_s=10.0)
     info = logread.read_info(path)
     assert info.metadata[SUMMARY_METADATA]["written"] == str(n)
@@ -332,8 +332,8 @@ def _push_until_failed(rec: Recorder, cid: int, timeout_s: float = 5.0) -> int:
 
 
 @pytest.mark.skipif(not os.path.exists("/dev/full"), reason="needs /dev/full")
-def test_disk_full_at_start_fails_the_recording_not_the_caller(writer: str) -> None:
-    rec = Recorder(RecorderConfig(writer=writer))
+def test_disk_full_at_start_fails_the_recording_not_the_caller() -> None:
+    rec = Recorder(RecorderConfig())
     cid = rec.register_channel("/x", "t.X", ["a", "b"])
     rec.start("/dev/full")
     _push_until_failed(rec, cid)
@@ -341,37 +341,6 @@ def test_disk_full_at_start_fails_the_recording_not_the_caller(writer: str) -> N
     assert status.state == "failed"
     assert "No space left on device" in status.error and "/dev/full" in status.error
     assert rec.push(cid, T0, (1.0, 2.0)) is False  # refused quietly after the failure
-
-
-@pytest.mark.skipif(
-    not (os.path.exists("/dev/full") and os.path.isdir("/proc/self/fd")),
-    reason="needs /dev/full and /proc",
-)
-def test_disk_full_mid_recording(tmp_path: Path) -> None:
-    rec = Recorder(RecorderConfig(chunk_size=1024, writer="thread"))
-    cid = rec.register_channel("/x", "t.X", ["a", "b"])
-    path = tmp_path / "m.mcap"
-    rec.start(path)
-    for i in range(200):
-        rec.push(cid, T0 + i, (float(i), 0.0))
-    _wait(lambda: rec.status().durable >= 100)
-    # the disk "fills up": the recording's descriptor now points at /dev/full
-    fds = [
-        int(fd)
-        for fd in os.listdir("/proc/self/fd")
-        if os.path.realpath(f"/proc/self/fd/{fd}") == str(path.resolve())
-    ]
-    assert len(fds) == 1
-    full = os.open("/dev/full", os.O_WRONLY)
-    try:
-        os.dup2(full, fds[0])
-        _push_until_failed(rec, cid)
-    finally:
-        os.close(full)
-    status = rec.stop()
-    assert status.state == "failed" and "No space left on device" in status.error
-    # what reached the disk before the failure is still readable
-    assert len(logread.load_topic(path, "/x")["a"]) >= 100
 
 
 def test_write_error_in_the_writer_process_mid_recording(tmp_path: Path) -> None:
@@ -399,8 +368,8 @@ def test_write_error_in_the_writer_process_mid_recording(tmp_path: Path) -> None
     assert len(got) >= status.durable and list(got) == [float(i) for i in range(len(got))]
 
 
-def test_start_stop_and_state_rules(tmp_path: Path, writer: str) -> None:
-    rec = Recorder(RecorderConfig(writer=writer, directory=str(tmp_path / "rec")))
+def test_start_stop_and_state_rules(tmp_path: Path) -> None:
+    rec = Recorder(RecorderConfig(directory=str(tmp_path / "rec")))
     assert rec.status().state == "idle"
     cid = rec.register_channel("/x", "t.X", ["a"])
     assert rec.push(cid, T0, (1.0,)) is False  # not recording: refused, not counted
@@ -421,8 +390,8 @@ def test_start_stop_and_state_rules(tmp_path: Path, writer: str) -> None:
     assert rec.status().dropped == 0
 
 
-def test_start_refuses_an_uncreatable_path(tmp_path: Path, writer: str) -> None:
-    rec = Recorder(RecorderConfig(writer=writer))
+def test_start_refuses_an_uncreatable_path(tmp_path: Path) -> None:
+    rec = Recorder(RecorderConfig())
     rec.register_channel("/x", "t.X", ["a"])
     (tmp_path / "file").write_text("not a directory")
     with pytest.raises(InitializationError, match="cannot create"):
@@ -470,45 +439,13 @@ def test_config_file_and_bounds() -> None:
         from_table(RecorderConfig, {"file_name": "x.log"}, "t")
     with pytest.raises(ConfigError, match="unknown"):
         from_table(RecorderConfig, {"chunk": 1}, "t")
-    with pytest.raises(ConfigError, match="zstd_level"):
-        from_table(RecorderConfig, {"zstd_level": 0}, "t")
-    assert cfg.zstd_level == 1
-
-
-@pytest.mark.parametrize("level", [1, 9])
-def test_chunks_are_compressed_at_the_configured_zstd_level(
-    tmp_path: Path, level: int, writer: str
-) -> None:
-    """Every chunk is exactly what zstd makes of its records at ``zstd_level``; mcap
-    Writers of other threads keep the library's level 3."""
-    import zstandard
-    from mcap.records import Chunk
-    from mcap.stream_reader import StreamReader
-
-    rec = Recorder(RecorderConfig(writer=writer, zstd_level=level, chunk_size=4096))
-    cid = rec.register_channel("/x", "t.X", ["a", "b"])
-    path = tmp_path / "z.mcap"
-    rec.start(path)
-    for i in range(2000):
-        rec.push(cid, T0 + i, (i * 0.001, math.sin(i * 0.01)))
-    rec.stop()
-    with path.open("rb") as fh:
-        chunks = [r for r in StreamReader(fh, emit_chunks=True).records if isinstance(r, Chunk)]
-    assert len(chunks) > 5
-    for ch in chunks:
-        assert ch.compression == "zstd"
-        raw = zstandard.ZstdDecompressor().decompress(ch.data, ch.uncompressed_size)
-        assert ch.data == zstandard.ZstdCompressor(level=level).compress(raw)
-    import mcap.writer
-
-    sample = b"mcap chunk " * 500
-    library = getattr(mcap.writer, "zstandard")  # noqa: B009 - not exported
-    assert library.compress(sample) == zstandard.compress(sample)  # level 3
+    with pytest.raises(ConfigError, match="unknown"):
+        from_table(RecorderConfig, {"zstd_level": 1}, "t")  # no public writer option gives it
 
 
 @pytest.mark.parametrize("compression", ["zstd", "lz4", "none"])
-def test_every_compression_round_trips(tmp_path: Path, compression: str, writer: str) -> None:
-    rec = Recorder(RecorderConfig(writer=writer, compression=compression, chunk_size=1024))
+def test_every_compression_round_trips(tmp_path: Path, compression: str) -> None:
+    rec = Recorder(RecorderConfig(compression=compression, chunk_size=1024))
     cid = rec.register_channel("/x", "t.X", ["a"])
     path = tmp_path / f"{compression}.mcap"
     rec.start(path)
@@ -518,14 +455,11 @@ def test_every_compression_round_trips(tmp_path: Path, compression: str, writer:
     assert list(logread.load_topic(path, "/x")["a"]) == [float(i) for i in range(300)]
 
 
-def test_writer_aligned_to_the_loop_works_only_between_cycles(tmp_path: Path, writer: str) -> None:
-    """With align_to_loop the writer thread encodes and writes (the shipper thread
-    pickles and sends) only in the gap between two control cycles (loop_gap_after_s
-    after a deadline until loop_gap_before_s before the next), and still writes
-    everything."""
-    cfg = RecorderConfig(
-        chunk_size=4096, loop_gap_after_s=3e-4, loop_gap_before_s=3e-4, writer=writer
-    )
+def test_writer_aligned_to_the_loop_works_only_between_cycles(tmp_path: Path) -> None:
+    """With align_to_loop the shipper thread pickles and sends only in the gap between
+    two control cycles (loop_gap_after_s after a deadline until loop_gap_before_s
+    before the next), and still everything is written."""
+    cfg = RecorderConfig(chunk_size=4096, loop_gap_after_s=3e-4, loop_gap_before_s=3e-4)
     rec = Recorder(cfg)
     cid = rec.register_channel("/x", "rig.X", [Field("v")])
     period = 1_000_000
@@ -549,9 +483,8 @@ def test_writer_aligned_to_the_loop_works_only_between_cycles(tmp_path: Path, wr
     finally:
         Recorder._gap_wait = original  # type: ignore[method-assign]
     assert status.state == "stopped" and status.written == 600
-    # the writer thread waits before every message; the shipper before every batch
-    # (the pushes come in 30 bursts of 20, 3 ms apart)
-    assert len(stamps) >= (600 if writer == "thread" else 20)
+    # the shipper waits before every batch (the pushes come in 30 bursts of 20, 3 ms apart)
+    assert len(stamps) >= 20
     phases = [(s - t0) % period for s in stamps]
     inside = sum(1 for x in phases if 300_000 <= x <= 700_000)
     # time.sleep wakes late by up to the timer slack and scheduling delay: allow a few
@@ -651,9 +584,9 @@ def test_record_encoding_reads_back_as_json_would_write_it() -> None:
     message json writes does, and what orjson refuses is written by json."""
     import numpy as np
 
-    from roller_rig.rig.recording.recorder import _ENCODER, _record_encoder, _sanitize
+    from roller_rig.rig.recording.schema import JSON_ENCODER, record_encoder, sanitize
 
-    enc = _record_encoder(("a", "b"))
+    enc = record_encoder(("a", "b"))
     cases: list[tuple[Any, Any]] = [
         (1.5, -0.0),
         (2.8272102704404358e-05, 1e300),
@@ -670,7 +603,7 @@ def test_record_encoding_reads_back_as_json_would_write_it() -> None:
     ]
     for values in cases:
         got = enc(1, values)
-        want = _ENCODER.encode(dict(zip(("a", "b"), _sanitize(values), strict=True)))
+        want = JSON_ENCODER.encode(dict(zip(("a", "b"), sanitize(values), strict=True)))
         assert json.loads(got) == json.loads(want), values
         for v, back in zip(values, json.loads(got).values(), strict=True):
             if isinstance(v, float) and math.isfinite(v):
@@ -682,44 +615,88 @@ def test_record_encoding_reads_back_as_json_would_write_it() -> None:
         enc(1, (RecorderConfig(), 1))
 
 
-@pytest.mark.parametrize("index", ["all", "chunk"])
-def test_the_fast_chunk_builder_writes_the_librarys_bytes(index: str) -> None:
-    """rig.recorder's chunk builder gives mcap's Writer byte for byte the file the
-    library's own builder gives."""
-    import io
+def test_fixed_layout_channel_is_cdr_that_foxglove_and_numpy_read(tmp_path: Path) -> None:
+    """A fixed-layout channel: schema encoding ros2msg, message encoding cdr, every
+    payload the same length, fields aligned to their size after the 4-byte CDR header;
+    the topic decodes in one np.frombuffer, NaN and int64 extremes included."""
+    import struct
 
-    from mcap.writer import CompressionType, IndexType, Writer
+    import numpy as np
 
-    from roller_rig.rig.recording.recorder import _FastChunkBuilder, _use_fast_chunks
-
-    def write(fast: bool) -> bytes:
-        out = io.BytesIO()
-        w = Writer(
-            out,
-            chunk_size=2**62,
-            compression=CompressionType.ZSTD,
-            index_types=IndexType.ALL if index == "all" else IndexType.CHUNK,
+    rec = Recorder(RecorderConfig(chunk_size=2048))
+    fields = [
+        Field("ok", "boolean"),
+        Field("x", unit="m", description="a length"),
+        Field("n", "integer"),
+        Field("flag", "boolean"),
+    ]
+    cid = rec.register_fixed_channel("/fixed", "rig/msg/Sample", fields)
+    path = tmp_path / "fixed.mcap"
+    rec.start(path)
+    sent = [
+        (i % 2 == 0, math.nan if i == 3 else i * 0.5, -(2**63) + i, i % 3 == 0) for i in range(700)
+    ]
+    for i, values in enumerate(sent):
+        assert rec.push(cid, T0 + i * 1000, values)
+    assert rec.push(cid, T0, (1.0,))  # wrong arity: invalid, not fatal
+    status = rec.stop()
+    assert (status.state, status.written, status.invalid) == ("stopped", 700, 1)
+    with path.open("rb") as fh:
+        reader = make_reader(fh)
+        summary = reader.get_summary()
+        assert summary is not None
+        ch = next(c for c in summary.channels.values() if c.topic == "/fixed")
+        schema = summary.schemas[ch.schema_id]
+        assert (schema.name, schema.encoding, ch.message_encoding) == (
+            "rig/msg/Sample",
+            "ros2msg",
+            "cdr",
         )
-        if fast:
-            _use_fast_chunks(w)
-            assert isinstance(getattr(w, "_Writer__chunk_builder"), _FastChunkBuilder)  # noqa: B009
-        w.start(profile="", library="t")
-        sid = w.register_schema("t.A", "jsonschema", b"{}")
-        ids = [w.register_channel(f"/c{i}", "json", sid, {"k": str(i)}) for i in range(3)]
-        rng = random.Random(5)
-        for k in range(3000):
-            t = 10**18 + k * 1000 + rng.randrange(-3000, 3000)  # not in order
-            w.add_message(ids[k % 3], t, rng.randbytes(rng.randrange(0, 40)), t - 7, k % 11)
-            if k % 700 == 699:
-                w.flush()
-        w.add_metadata("m", {"a": "b"})
-        w.add_attachment(1, 2, "x.txt", "text/plain", b"hello")
-        w.finish()
-        return out.getvalue()
+        assert schema.data.decode().splitlines() == [
+            "bool ok",
+            "float64 x  # a length [m]",
+            "int64 n",
+            "bool flag",
+        ]
+        payloads = [m.data for _, _, m in reader.iter_messages(topics=["/fixed"])]
+    # CDR: header 00 01 00 00, bool at 0, float64 at 8, int64 at 16, bool at 24 (after the header)
+    assert {len(p) for p in payloads} == {4 + 25}
+    assert payloads[1] == b"\x00\x01\x00\x00" + struct.pack("<?7xdq?", *sent[1])
+    scan = logread.scan_log(path, columns={"/fixed": {"x": "float", "ok": "bool"}})
+    col = scan.columns["/fixed"]
+    assert np.array_equal(col.values["x"], [v[1] for v in sent], equal_nan=True)
+    assert col.values["ok"].tolist() == [v[0] for v in sent]
+    assert (col.t_ns - _offset(path)).tolist() == [T0 + i * 1000 for i in range(700)]
+    msgs = list(logread.iter_messages(path, "/fixed"))
+    assert msgs[5].data == {"ok": False, "x": 2.5, "n": -(2**63) + 5, "flag": False}
+    with pytest.raises(InitializationError, match="fixed-layout channel takes"):
+        Recorder().register_fixed_channel("/s", "rig/msg/S", [Field("name", "string")])
+    with pytest.raises(InitializationError, match="pkg/msg/Type"):
+        Recorder().register_fixed_channel("/s", "rig.S", [Field("a")])
 
-    fast, stock = write(True), write(False)
-    assert fast == stock
-    assert len(fast) > 10_000
+
+def test_log_times_are_unix_epoch_advanced_by_the_monotonic_clock(tmp_path: Path) -> None:
+    """The producers stamp on the monotonic clock; the file holds Unix epoch log times
+    (the first within a minute of time.time()), the offset in metadata rig.recording,
+    and the spacing of the pushed stamps exactly."""
+    rec = Recorder(RecorderConfig())
+    cid = rec.register_channel("/x", "rig.X", ["a"])
+    path = tmp_path / "epoch.mcap"
+    rec.start(path)
+    t = time.monotonic_ns()
+    for i in range(5):
+        assert rec.push(cid, t + i * 123_456, (float(i),))
+    rec.stop()
+    info = logread.read_info(path)
+    meta = info.metadata["rig.recording"]
+    assert meta["time_base"] == "unix_epoch"
+    off = int(meta["epoch_offset_ns"])
+    got = [m.log_time_ns for m in logread.iter_messages(path, "/x")]
+    assert abs(got[0] * 1e-9 - time.time()) < 60.0
+    assert got == [t + i * 123_456 + off for i in range(5)]
+    with path.open("rb") as fh:
+        msgs = [m for _, _, m in make_reader(fh).iter_messages(topics=["/x"])]
+    assert [m.publish_time for m in msgs] == got
 
 
 def test_recorder_thread_stack_setting_is_restored(tmp_path: Path) -> None:
@@ -728,7 +705,7 @@ def test_recorder_thread_stack_setting_is_restored(tmp_path: Path) -> None:
     import threading
 
     before = threading.stack_size()
-    rec = Recorder(RecorderConfig(writer="thread"))
+    rec = Recorder(RecorderConfig())
     cid = rec.register_channel("/x", "rig.X", ["a"])
     rec.start(tmp_path / "a.mcap")
     assert rec.push(cid, 1, (1.0,))

@@ -1,30 +1,29 @@
-"""MCAP recorder: a writer thread behind a bounded queue, crash-safe, Foxglove-readable.
+"""MCAP recorder: a non-blocking push API in the recording process, the file work in a
+writer process.
 
 Producers (the control loop, the plant simulator, the operator interface) register
 channels before :meth:`Recorder.start` and then call :meth:`Recorder.push` or
-:meth:`Recorder.push_frame` with a channel id, a time stamp in nanoseconds and a
-tuple of values. Those calls never block, never do JSON and never raise on a full
-queue or a failed file: they append a tuple to the queue and return ``True``, or
-count a drop and return ``False``.
+:meth:`Recorder.push_frame` with a channel id, a time stamp in nanoseconds on the
+``time.monotonic_ns`` clock and a tuple of values. Those calls never block, never
+encode and never raise on a full queue or a failed file: they append a tuple to the
+queue and return ``True``, or count a drop and return ``False``.
 
 The queue
     An unbounded :class:`collections.deque` used as a bounded queue: ``push`` checks
     ``len(queue) >= queue_capacity`` first and, when full, counts a drop and returns
     ``False``; the newest message is the one dropped and nothing already queued is
-    overwritten (a ``deque(maxlen=...)`` would silently discard the oldest instead).
-    ``deque.append`` and ``deque.popleft`` are atomic under the GIL, so any thread may
-    push. With a single producing thread the counters are exact
-    (``pushed == written + dropped + invalid``); with several producers the capacity
-    check may be passed by one extra message per concurrent producer.
+    overwritten. ``deque.append`` and ``deque.popleft`` are atomic under the GIL, so
+    any thread may push. With a single producing thread the counters are exact
+    (``pushed == written + dropped + invalid``).
 
-The writer thread
-    Pops tuples, builds one JSON object per message from the channel's field names,
-    and adds it to the MCAP file. Chunking is driven by the recorder, not by the
-    mcap library: a chunk is closed when its uncompressed size reaches
-    ``chunk_size`` or when ``flush_interval_s`` has passed, and every closed chunk is
-    flushed to the operating system at once (``fsync`` optionally). A SIGKILL of the
-    process therefore loses only the chunk in progress; the file stays readable with
-    :mod:`rig.logread`, which tolerates the missing footer.
+The writer process
+    A shipper thread pickles batches of queued tuples onto a socket pair
+    (:mod:`multiprocessing.connection`) to ``python -m rig.recording.writer_proc``,
+    which encodes the messages, writes the MCAP file with the mcap library
+    (:mod:`rig.recording.mcapfile`: chunks closed at ``chunk_size`` or after
+    ``flush_interval_s`` and handed to the OS at once, so a kill loses only the open
+    chunk) and reports its counters back. The writer of a recording that stopped
+    cleanly serves the next one.
 
 Failures
     Any error writing the file (a full disk, an I/O error) stops the recording: the
@@ -33,26 +32,17 @@ Failures
     state, the counts and the error.
 
 Time stamps
-    ``t_ns`` is written as the MCAP log time and publish time, in nanoseconds, on
-    whatever clock the caller uses (the loop's monotonic clock or wall clock);
-    metadata record ``rig.recording`` holds both clocks at the start so readers can
-    convert.
+    ``t_ns`` is on the monotonic clock; the file holds Unix epoch log times (the
+    offset is taken once at the start of the recording, :mod:`rig.recording.mcapfile`).
 """
 
 from __future__ import annotations
 
-import base64
 import collections
 import contextlib
-import dataclasses
-import itertools
-import json
-import math
 import os
 import pickle
-import re
 import socket
-import struct
 import subprocess
 import sys
 import threading
@@ -60,149 +50,59 @@ import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from datetime import datetime
+from multiprocessing.connection import Connection
 from pathlib import Path
-from typing import IO, Any, Final, Literal
+from typing import Any, Final, Literal
 
-import mcap.writer as _mcap_writer
-import orjson
-import zstandard
-from mcap._chunk_builder import ChunkBuilder
-from mcap.data_stream import RecordBuilder
-from mcap.records import Message, MessageIndex
-from mcap.writer import CompressionType, IndexType, Writer
-
-from roller_rig.rig.config import CONFIG_DIR, bounded, from_table, load_toml
-from roller_rig.rig.errors import ConfigError, InitializationError, OperationError
-from roller_rig.rig.recording.link import Link
+from roller_rig.rig.errors import InitializationError, OperationError
+from roller_rig.rig.recording.mcapfile import Counters, FileContext
+from roller_rig.rig.recording.schema import (
+    CAN_FRAME_SCHEMA,
+    CONFIG_ATTACHMENT,
+    CONFIG_METADATA,
+    DBC_ATTACHMENT,
+    FAULT_SCHEMA,
+    FIELD_RE,
+    FRAME_FIELDS,
+    FRAME_JSON_SCHEMA,
+    JSON_TYPES,
+    RECORDER_STATUS_SCHEMA,
+    RECORDER_STATUS_TOPIC,
+    RECORDING_METADATA,
+    SUMMARY_METADATA,
+    TOPIC_RE,
+    TRANSITION_SCHEMA,
+    ChannelSpec,
+    Field,
+    FixedLayout,
+    fixed_layout,
+    record_schema,
+)
+from roller_rig.rig.recording.settings import TAG_RE, RecorderConfig, load_recorder_config
 from roller_rig.rig.runtime.rt import LoopConfig, RtResult, set_affinity, set_sched_fifo
 
-CAN_FRAME_SCHEMA: Final = "rig.CanFrame"
-"""Schema name of CAN frame channels (see :meth:`Recorder.register_frame_channel`)."""
-TRANSITION_SCHEMA: Final = "rig.StateTransition"
-"""Schema name of state-transition channels: fields from_state, to_state, reason."""
-FAULT_SCHEMA: Final = "rig.Fault"
-"""Schema name of fault channels: fields code, message."""
-RECORDER_STATUS_SCHEMA: Final = "rig.RecorderStatus"
-"""Schema name of the recorder's own status channel."""
-RECORDER_STATUS_TOPIC: Final = "/rig/recorder/status"
-"""Topic of the recorder's own status channel, written by the writer thread."""
-RECORDING_METADATA: Final = "rig.recording"
-"""Metadata record written at start: clocks, host, tag, file name."""
-CONFIG_METADATA: Final = "rig.config"
-"""Metadata record with the resolved configuration, flattened to dotted keys."""
-SUMMARY_METADATA: Final = "rig.recorder.summary"
-"""Metadata record written at a clean stop: written, dropped and invalid counts."""
-CONFIG_ATTACHMENT: Final = "config.json"
-DBC_ATTACHMENT: Final = "rig.dbc"
-
-JsonType = Literal["number", "integer", "boolean", "string"]
-_JSON_TYPES: Final = ("number", "integer", "boolean", "string")
-_TOPIC_RE: Final = re.compile(r"^/?[A-Za-z0-9_][A-Za-z0-9_./-]*$")
-_FIELD_RE: Final = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
-_TAG_RE: Final = re.compile(r"^[A-Za-z0-9_.-]+$")
-_MESSAGE_RECORD_OVERHEAD: Final = 31
-"""Bytes of an MCAP Message record besides its data: opcode 1, length 8, channel 2,
-sequence 4, log time 8, publish time 8."""
+__all__ = [
+    "CAN_FRAME_SCHEMA",
+    "CONFIG_ATTACHMENT",
+    "CONFIG_METADATA",
+    "DBC_ATTACHMENT",
+    "FAULT_SCHEMA",
+    "RECORDER_STATUS_SCHEMA",
+    "RECORDER_STATUS_TOPIC",
+    "RECORDING_METADATA",
+    "SUMMARY_METADATA",
+    "TRANSITION_SCHEMA",
+    "ChannelSpec",
+    "Field",
+    "Recorder",
+    "RecorderConfig",
+    "RecorderStatus",
+    "load_recorder_config",
+    "shipper_rt",
+    "wait_for_gap",
+]
 
 RecorderState = Literal["idle", "recording", "stopped", "failed"]
-
-
-@dataclass(frozen=True)
-class RecorderConfig:
-    """Recorder settings, from config/recorder.toml ``[recorder]``."""
-
-    enabled: bool = bounded(default=True)
-    """Record from start-up in the main job and the daemon."""
-    directory: str = bounded(default="recordings")
-    """Directory of the recordings, relative to the working directory unless absolute."""
-    file_name: str = bounded(default="%Y%m%d-%H%M%S-{tag}.mcap")
-    """File name: strftime codes (local time at start) and ``{tag}``; must end in .mcap."""
-    default_tag: str = bounded(default="run")
-    """Tag used when start() is given none."""
-    queue_capacity: int = bounded(ge=16, le=10_000_000, default=65536)
-    """Messages the queue holds before push() drops."""
-    chunk_size: int = bounded(ge=1024, le=64 * 1024 * 1024, unit="B", default=65536)
-    """Uncompressed bytes after which a chunk is closed and flushed to the OS."""
-    flush_interval_s: float = bounded(gt=0.0, le=60.0, unit="s", default=0.25)
-    """Longest time a written message waits in an open chunk."""
-    compression: str = bounded(choices=("zstd", "lz4", "none"), default="zstd")
-    """Chunk compression."""
-    zstd_level: int = bounded(ge=1, le=22, default=1)
-    """zstd compression level of the chunks (``compression = "zstd"``). Level 1 builds a
-    32 KiB match table for a 64 KiB chunk where zstd's default level 3 builds 384 KiB, for
-    almost the same file size; the writer's compression then disturbs a control loop on
-    the next CPU far less (BENCHMARKS.md, recorder lateness)."""
-    poll_interval_s: float = bounded(gt=0.0, le=0.1, unit="s", default=0.002)
-    """Writer thread's sleep when the queue is empty."""
-    status_interval_s: float = bounded(gt=0.0, le=60.0, unit="s", default=1.0)
-    """Period of the recorder status messages in the file."""
-    fsync: bool = bounded(default=False)
-    """fsync after every chunk (survives power loss, not only a process kill)."""
-    writer_batch: int = bounded(ge=1, le=100_000, default=16)
-    """Messages the writer encodes before it gives the GIL away for ``writer_yield_s``."""
-    writer_yield_s: float = bounded(ge=0.0, le=0.01, unit="s", default=5e-5)
-    """Sleep between batches while the queue is not empty (0: no yield)."""
-    message_index: bool = bounded(default=False)
-    """Write MCAP message indexes (per-message offsets after each chunk). Off: a chunk
-    close costs the writer less (and stalls a waiting control loop less); readers
-    still find every message through the chunk indexes."""
-    loop_gap_after_s: float = bounded(ge=0.0, le=0.1, unit="s", default=3e-4)
-    """With :meth:`Recorder.align_to_loop`: the writer thread (or, with the writer
-    process, the shipper thread) works only from this long after a loop deadline (the
-    cycle's read, update and write are done by then) ..."""
-    loop_gap_before_s: float = bounded(ge=0.0, le=0.1, unit="s", default=3e-4)
-    """... until this long before the next deadline (the loop wakes up to spin then)."""
-    writer: str = bounded(choices=("process", "thread"), default="process")
-    """Where messages are encoded and written. ``process``: in a child process
-    (:mod:`rig.recorder_proc`); the recording process keeps only a shipper thread that
-    pickles batches of queued tuples onto a socket, so JSON encoding, compression and
-    file I/O never hold the recording process's GIL. ``thread``: in a writer thread of
-    the recording process itself."""
-    writer_nice: int = bounded(ge=0, le=19, default=10)
-    """Nice value the writer process adds to its own (it yields the CPU to the loop
-    and the plant simulator when they share a core)."""
-    ship_batch: int = bounded(ge=1, le=1_000_000, default=4096)
-    """Most messages the shipper thread pickles into one batch for the writer process."""
-
-    def __post_init__(self) -> None:
-        if not self.file_name.endswith(".mcap") or "/" in self.file_name:
-            raise ValueError(f"file_name {self.file_name!r} must be a plain name ending in .mcap")
-        if not _TAG_RE.match(self.default_tag):
-            raise ValueError(f"default_tag {self.default_tag!r} may hold only A-Z a-z 0-9 _ . -")
-        if not self.directory:
-            raise ValueError("directory must not be empty")
-
-
-def load_recorder_config(path: str | Path | None = None) -> RecorderConfig:
-    """Load ``[recorder]`` from ``path`` (default config/recorder.toml)."""
-    p = Path(path) if path is not None else CONFIG_DIR / "recorder.toml"
-    doc = load_toml(p)
-    if "recorder" not in doc:
-        raise ConfigError(f"{p}: missing table [recorder]")
-    return from_table(RecorderConfig, doc["recorder"], f"{p} [recorder]")
-
-
-@dataclass(frozen=True)
-class Field:
-    """One field of a channel: JSON name, JSON Schema type, SI unit, description."""
-
-    name: str
-    type: JsonType = "number"
-    unit: str = ""
-    description: str = ""
-
-
-@dataclass(frozen=True)
-class ChannelSpec:
-    """A registered channel: topic, schema name, JSON Schema and ordered field names."""
-
-    id: int
-    topic: str
-    schema_name: str
-    schema: Mapping[str, Any]
-    fields: tuple[str, ...]
-    kind: Literal["record", "frame"]
-    metadata: Mapping[str, str]
 
 
 @dataclass(frozen=True)
@@ -227,245 +127,6 @@ class RecorderStatus:
     queue_depth: int
     chunks: int
     bytes_written: int
-
-
-def _flatten(prefix: str, value: Any, out: dict[str, str]) -> None:
-    if isinstance(value, Mapping):
-        for k, v in value.items():
-            _flatten(f"{prefix}.{k}" if prefix else str(k), v, out)
-    else:
-        out[prefix] = json.dumps(value, default=str)
-
-
-def _to_builtin(obj: Any) -> Any:
-    """JSON fallback for numpy scalars and bytes."""
-    item = getattr(obj, "item", None)
-    if callable(item):
-        return item()
-    if isinstance(obj, (bytes, bytearray, memoryview)):
-        return base64.b64encode(bytes(obj)).decode("ascii")
-    raise TypeError(f"value {obj!r} of type {type(obj).__name__} is not JSON serialisable")
-
-
-def _sanitize(values: Sequence[Any]) -> list[Any]:
-    """Replace non-finite floats (not valid JSON) by None (JSON null)."""
-    return [None if isinstance(v, float) and not math.isfinite(v) else v for v in values]
-
-
-_ENCODER: Final = json.JSONEncoder(
-    allow_nan=False, separators=(",", ":"), default=_to_builtin, ensure_ascii=True
-)
-
-
-def _record_schema(schema_name: str, fields: Sequence[Field], description: str) -> dict[str, Any]:
-    props: dict[str, Any] = {}
-    for f in fields:
-        prop: dict[str, Any] = {"type": f.type}
-        text = f.description
-        if f.unit:
-            text = f"{text} [{f.unit}]".strip()
-        if text:
-            prop["description"] = text
-        props[f.name] = prop
-    schema: dict[str, Any] = {
-        "title": schema_name,
-        "type": "object",
-        "properties": props,
-        "required": [f.name for f in fields],
-    }
-    if description:
-        schema["description"] = description
-    return schema
-
-
-FRAME_FIELDS: Final = (
-    "timestamp",
-    "id",
-    "is_fd",
-    "is_extended",
-    "is_error",
-    "bitrate_switch",
-    "error_state_indicator",
-    "dlc",
-    "data",
-    "data_hex",
-)
-
-FRAME_JSON_SCHEMA: Final[Mapping[str, Any]] = {
-    "title": CAN_FRAME_SCHEMA,
-    "type": "object",
-    "description": "One CAN or CAN FD frame as seen on the bus.",
-    "properties": {
-        "timestamp": {
-            "type": "object",
-            "title": "time",
-            "description": "Frame time (the message log time split in seconds and nanoseconds)",
-            "properties": {
-                "sec": {"type": "integer", "minimum": 0},
-                "nsec": {"type": "integer", "minimum": 0, "maximum": 999999999},
-            },
-        },
-        "id": {"type": "integer", "description": "Arbitration id (11 or 29 bit)"},
-        "is_fd": {"type": "boolean"},
-        "is_extended": {"type": "boolean", "description": "29-bit identifier"},
-        "is_error": {"type": "boolean", "description": "Error frame"},
-        "bitrate_switch": {"type": "boolean", "description": "CAN FD BRS flag"},
-        "error_state_indicator": {"type": "boolean", "description": "CAN FD ESI flag"},
-        "dlc": {"type": "integer", "description": "Data length [B]"},
-        "data": {"type": "string", "contentEncoding": "base64"},
-        "data_hex": {"type": "string", "description": "Data as upper-case hex, for humans"},
-    },
-    "required": list(FRAME_FIELDS),
-}
-
-_RECORDER_STATUS_FIELDS: Final = (
-    Field("written", "integer", description="messages written so far"),
-    Field("dropped", "integer", description="pushes refused because the queue was full"),
-    Field("invalid", "integer", description="messages that could not be encoded"),
-    Field("queue_depth", "integer", description="messages waiting in the queue"),
-)
-
-
-def _encode_frame(t_ns: int, values: tuple[Any, ...]) -> bytes:
-    can_id, is_fd, is_ext, is_err, brs, esi, dlc, data = values
-    sec, nsec = divmod(t_ns, 1_000_000_000)
-    obj = {
-        "timestamp": {"sec": sec, "nsec": nsec},
-        "id": int(can_id),
-        "is_fd": bool(is_fd),
-        "is_extended": bool(is_ext),
-        "is_error": bool(is_err),
-        "bitrate_switch": bool(brs),
-        "error_state_indicator": bool(esi),
-        "dlc": int(dlc),
-        "data": base64.b64encode(data).decode("ascii"),
-        "data_hex": data.hex().upper(),
-    }
-    return orjson.dumps(obj)
-
-
-_ORJSON_OPTIONS: Final = orjson.OPT_PASSTHROUGH_DATACLASS | orjson.OPT_PASSTHROUGH_DATETIME
-"""Dataclasses and datetimes go to ``_to_builtin`` (and are refused), as json refuses them."""
-
-
-def _record_encoder(fields: tuple[str, ...]) -> Callable[[int, tuple[Any, ...]], bytes]:
-    """The JSON encoder of one record channel's messages. orjson writes them (about 7x
-    faster than json: 1.3 against 9.2 us for the 16 fields of /ctrl/cascade), NaN and
-    infinities as null, floats in their shortest form that reads back to the same
-    float; what orjson refuses (an integer beyond 64 bits, a lone surrogate, a value
-    ``_to_builtin`` cannot turn into JSON) goes to json, which writes it or refuses it
-    as before."""
-    n = len(fields)
-    dumps = orjson.dumps
-    refused = orjson.JSONEncodeError
-    options = _ORJSON_OPTIONS
-
-    def encode(t_ns: int, values: tuple[Any, ...]) -> bytes:
-        if len(values) != n:
-            raise ValueError(f"{len(values)} values for {n} fields {fields}")
-        obj = dict(zip(fields, values, strict=True))
-        try:
-            return dumps(obj, default=_to_builtin, option=options)
-        except refused:
-            pass
-        try:
-            text = _ENCODER.encode(obj)
-        except ValueError:
-            text = _ENCODER.encode(dict(zip(fields, _sanitize(values), strict=True)))
-        return text.encode("ascii")
-
-    return encode
-
-
-class _ZstdAtLevel:
-    """Stands in for the zstandard module inside mcap.writer, which compresses every
-    chunk with ``zstandard.compress(data)`` (zstd's default level 3, a new compression
-    context each time) and has no setting for either: the thread that writes a
-    recording compresses at the level its :class:`_McapFile` set
-    (:func:`_use_zstd_level`), with one context it keeps; any other thread as the
-    library would. Measured (BENCHMARKS.md, recorder lateness): the library's level 3
-    with a new context per chunk raised the lateness p99 of a control loop on the next
-    CPU by about 100 us; level 1 with a kept context by far less."""
-
-    def __init__(self) -> None:
-        self._local = threading.local()
-
-    def set_level(self, level: int) -> None:
-        if getattr(self._local, "level", None) != level:
-            self._local.level = level
-            self._local.compressor = zstandard.ZstdCompressor(level=level)
-
-    def compress(self, data: bytes) -> bytes:
-        compressor = getattr(self._local, "compressor", None)
-        if compressor is None:
-            return zstandard.compress(data)
-        out: bytes = compressor.compress(data)
-        return out
-
-
-_ZSTD: Final = _ZstdAtLevel()
-setattr(_mcap_writer, "zstandard", _ZSTD)  # noqa: B010 - not exported; see _ZstdAtLevel
-
-
-def _use_zstd_level(level: int) -> None:
-    """Compress the chunks this thread's mcap Writer closes at zstd ``level``."""
-    _ZSTD.set_level(level)
-
-
-_MESSAGE_RECORD: Final = struct.Struct("<BQHIQQ")
-"""A Message record's opcode, length, channel id, sequence, log and publish time."""
-
-
-class _FastMessageIndex(MessageIndex):
-    """mcap's MessageIndex, written with one struct call instead of two per entry."""
-
-    def write(self, stream: RecordBuilder) -> None:
-        recs = self.records
-        n = len(recs)
-        stream.write(
-            struct.pack(
-                f"<BQHI{2 * n}Q",
-                0x07,  # MessageIndex
-                6 + 16 * n,
-                self.channel_id,
-                16 * n,
-                *itertools.chain.from_iterable(recs),
-            )
-        )
-
-
-class _FastChunkBuilder(ChunkBuilder):
-    """mcap's ChunkBuilder, the same bytes with less Python per message: the Message
-    record goes out in two writes instead of seven, and its index in one
-    (tests/test_recorder.py compares whole files with the library's builder)."""
-
-    def add_message(self, message: Message) -> None:
-        t = message.log_time
-        if self.num_messages == 0 or t < self.message_start_time:
-            self.message_start_time = t
-        if t > self.message_end_time:
-            self.message_end_time = t
-        cid = message.channel_id
-        index = self.message_indices.get(cid)
-        if index is None:
-            index = self.message_indices[cid] = _FastMessageIndex(channel_id=cid, records=[])
-        out = self.record_writer
-        index.records.append((t, out.count))
-        self.num_messages += 1
-        data = message.data
-        out.write(
-            _MESSAGE_RECORD.pack(
-                0x05, 22 + len(data), cid, message.sequence, t, message.publish_time
-            )
-        )
-        out.write(data)
-
-
-def _use_fast_chunks(writer: Writer) -> None:
-    """Give an mcap Writer the :class:`_FastChunkBuilder` (it has no setting for its
-    chunk builder; the attribute is the library's, pinned in pyproject.toml)."""
-    if getattr(writer, "_Writer__chunk_builder", None) is not None:
-        writer._Writer__chunk_builder = _FastChunkBuilder()  # type: ignore[attr-defined]
 
 
 RECORDER_THREAD_STACK_BYTES: Final = 512 * 1024
@@ -493,23 +154,37 @@ def _start_small_stack(thread: threading.Thread) -> None:
 WRITER_MODULE: Final = "roller_rig.rig.recording.writer_proc"
 """The writer process's module, run with ``python -m``."""
 
-_COMPRESSION: Final = {
-    "zstd": CompressionType.ZSTD,
-    "lz4": CompressionType.LZ4,
-    "none": CompressionType.NONE,
-}
+
+def recv_within(conn: Connection, timeout_s: float | None) -> Any | None:
+    """The next message on ``conn``, or None when none arrives within ``timeout_s``
+    [s] (None: wait as long as it takes). A closed peer raises EOFError."""
+    return conn.recv() if conn.poll(timeout_s) else None
+
+
+def recv_ready(conn: Connection) -> list[Any]:
+    """Every message that has already arrived on ``conn``, without waiting. A closed
+    peer raises EOFError, after the messages that came before it were returned."""
+    out: list[Any] = []
+    while conn.poll(0.0):
+        try:
+            out.append(conn.recv())
+        except EOFError:
+            if out:
+                return out
+            raise
+    return out
 
 
 class Recorder:
-    """MCAP recorder with a non-blocking push API and its own writer thread.
+    """MCAP recorder with a non-blocking push API and its own writer process.
 
     ``dbc_text`` and ``resolved_config`` (the configuration the run uses, a nested
     mapping) are stored in every file this recorder writes, as attachments
     ``rig.dbc`` and ``config.json`` and as metadata ``rig.config``; :meth:`start` may
     replace them. Register channels before the first :meth:`start`.
 
-    With ``writer = "process"`` the writer process of a recording that stopped cleanly
-    serves the next one too (:meth:`_spawn_writer`); :meth:`close` ends it.
+    The writer process of a recording that stopped cleanly serves the next one too
+    (:meth:`_spawn_writer`); :meth:`close` ends it.
     """
 
     def __init__(
@@ -535,7 +210,7 @@ class Recorder:
         self._path = ""
         self._error = ""
         self._dropped = 0
-        self._counters = _Counters()
+        self._counters = Counters()
         self._ship_invalid = 0
         self._ship_last_invalid = ""
         self._stop_timeout_s = 30.0
@@ -543,7 +218,7 @@ class Recorder:
         self._writer_rt: tuple[RtResult, ...] = ()
         self.writer_pid = 0
         """Process id of the newest writer process (0: none started yet)."""
-        self._idle_writer: tuple[subprocess.Popen[bytes], Link] | None = None
+        self._idle_writer: tuple[subprocess.Popen[bytes], Connection] | None = None
         """The writer process of the last recording that stopped cleanly, waiting for
         the next set-up (see :meth:`start`); None when there is none."""
         self.ship_rt_results: tuple[RtResult, ...] = ()
@@ -558,12 +233,13 @@ class Recorder:
         schema_name: str,
         schema: Mapping[str, Any],
         fields: tuple[str, ...],
-        kind: Literal["record", "frame"],
+        kind: Literal["record", "frame", "fixed"],
         metadata: Mapping[str, str],
+        layout: FixedLayout | None = None,
     ) -> int:
         if self._thread is not None:
             raise InitializationError(f"channel {topic!r}: register channels before start()")
-        if not _TOPIC_RE.match(topic):
+        if not TOPIC_RE.match(topic):
             raise InitializationError(f"channel topic {topic!r} is not a valid topic name")
         if topic in self._topics or topic == RECORDER_STATUS_TOPIC:
             raise InitializationError(f"channel topic {topic!r} is registered twice")
@@ -571,7 +247,7 @@ class Recorder:
             raise InitializationError(f"channel {topic!r}: empty schema name")
         cid = len(self._specs)
         self._specs.append(
-            ChannelSpec(cid, topic, schema_name, schema, fields, kind, dict(metadata))
+            ChannelSpec(cid, topic, schema_name, schema, fields, kind, dict(metadata), layout)
         )
         self._topics.add(topic)
         return cid
@@ -597,17 +273,48 @@ class Recorder:
             raise InitializationError(f"channel {topic!r}: no fields")
         names = tuple(f.name for f in specs)
         for f in specs:
-            if not _FIELD_RE.match(f.name):
+            if not FIELD_RE.match(f.name):
                 raise InitializationError(f"channel {topic!r}: bad field name {f.name!r}")
-            if f.type not in _JSON_TYPES:
+            if f.type not in JSON_TYPES:
                 raise InitializationError(
                     f"channel {topic!r}: field {f.name!r} has type {f.type!r}, "
-                    f"expected one of {', '.join(_JSON_TYPES)}"
+                    f"expected one of {', '.join(JSON_TYPES)}"
                 )
         if len(set(names)) != len(names):
             raise InitializationError(f"channel {topic!r}: duplicate field names in {names}")
-        schema = _record_schema(schema_name, specs, description)
+        schema = record_schema(schema_name, specs, description)
         return self._add_spec(topic, schema_name, schema, names, "record", metadata or {})
+
+    def register_fixed_channel(
+        self,
+        topic: str,
+        schema_name: str,
+        fields: Sequence[Field],
+        *,
+        metadata: Mapping[str, str] | None = None,
+    ) -> int:
+        """Register a fixed-layout channel (CDR, schema ``ros2msg``, see
+        :mod:`rig.recording.schema`); returns its id for :meth:`push`.
+
+        ``fields``: types ``number`` (float64), ``integer`` (int64) or ``boolean``
+        (bool); ``schema_name`` a ros2msg name ``pkg/msg/Type``. Every message has the
+        same length, so a reader decodes a topic in one numpy call
+        (:func:`rig.recording.reader.read_fixed`). A value tuple of the wrong length
+        or type is counted invalid.
+        """
+        names = tuple(f.name for f in fields)
+        if not names:
+            raise InitializationError(f"channel {topic!r}: no fields")
+        for f in fields:
+            if not FIELD_RE.match(f.name):
+                raise InitializationError(f"channel {topic!r}: bad field name {f.name!r}")
+        if len(set(names)) != len(names):
+            raise InitializationError(f"channel {topic!r}: duplicate field names in {names}")
+        try:
+            layout = fixed_layout(schema_name, fields)
+        except ValueError as exc:
+            raise InitializationError(f"channel {topic!r}: {exc}") from exc
+        return self._add_spec(topic, schema_name, {}, names, "fixed", metadata or {}, layout)
 
     def register_frame_channel(
         self, topic: str, *, bus: str = "can0", direction: Literal["rx", "tx"] = "rx"
@@ -720,7 +427,7 @@ class Recorder:
     def make_path(self, tag: str | None = None, now: datetime | None = None) -> Path:
         """The next recording path from the naming scheme (not yet existing)."""
         tag = tag if tag is not None else self.config.default_tag
-        if not _TAG_RE.match(tag):
+        if not TAG_RE.match(tag):
             raise OperationError(f"recording tag {tag!r} may hold only A-Z a-z 0-9 _ . -")
         when = now or datetime.now()
         name = tag.join(when.strftime(part) for part in self.config.file_name.split("{tag}"))
@@ -741,17 +448,16 @@ class Recorder:
         cpu_affinity: tuple[int, ...] = (),
         cycle_end_ns: Callable[[], int] | None = None,
     ) -> None:
-        """Let the writer thread work only in the gap between two control cycles.
+        """Let the shipper thread and the writer process work only in the gap between
+        two control cycles.
 
         ``t0_ns()`` gives the loop's deadline 0 on the ``time.monotonic_ns`` clock (0
-        while the loop has not started), ``period_ns`` its period. The writer then
-        encodes and writes only from ``loop_gap_after_s`` after a deadline until
+        while the loop has not started), ``period_ns`` its period. The shipper then
+        pickles and sends only from ``loop_gap_after_s`` after a deadline until
         ``loop_gap_before_s`` before the next, so it holds the GIL while the loop
-        sleeps, not while it runs: with the writer running at any time a waking loop
-        waited for the GIL after every blocking call (measured: 1 % overruns at 1 kHz
-        against 0.14 % without the recorder).
+        sleeps, not while it runs; the writer process closes its chunks in the same gap.
 
-        With the writer process, ``sched_fifo_priority`` (1..99, below the loop's) and
+        ``sched_fifo_priority`` (1..99, below the loop's) and
         ``cpu_affinity`` (the loop's CPUs) put the shipper thread on the loop's core
         under SCHED_FIFO, beneath the loop: it then runs only while the loop sleeps,
         and no ordinary process can preempt it while it holds the GIL (a descheduled
@@ -779,7 +485,7 @@ class Recorder:
         dbc_text: str | None = None,
         resolved_config: Mapping[str, Any] | None = None,
     ) -> Path:
-        """Open a new recording and start the writer thread; returns the file path.
+        """Open a new recording and start the shipper thread; returns the file path.
 
         ``path`` defaults to the naming scheme with ``tag``. Raises
         :class:`InitializationError` when the file cannot be created and
@@ -798,7 +504,7 @@ class Recorder:
             p = Path(path) if path is not None else self.make_path(tag)
             try:
                 p.parent.mkdir(parents=True, exist_ok=True)
-                stream = open(p, "wb")  # noqa: SIM115 - closed by the writer thread
+                p.open("wb").close()  # the writer process opens it again
             except OSError as exc:
                 self._state = "failed"
                 self._error = f"cannot create {p}: {exc}"
@@ -807,28 +513,22 @@ class Recorder:
             self._path = str(p)
             self._error = ""
             self._dropped = 0
-            self._counters = _Counters()
+            self._counters = Counters()
             self._ship_invalid = 0
             self._ship_last_invalid = ""
             self._stop_requested = False
             self._state = "recording"
             self._accepting = True
-            context = _FileContext(
+            context = FileContext(
                 path=p,
                 tag=tag if tag is not None else self.config.default_tag,
                 dbc_text=self._dbc_text,
                 resolved_config=self._resolved_config,
             )
-            if self.config.writer == "process":
-                stream.close()
-                proc, link = self._spawn_writer(context)
-                self._thread = threading.Thread(
-                    target=self._ship, args=(proc, link), name="rig-recorder-ship", daemon=True
-                )
-            else:
-                self._thread = threading.Thread(
-                    target=self._run, args=(stream, context), name="rig-recorder", daemon=True
-                )
+            proc, link = self._spawn_writer(context)
+            self._thread = threading.Thread(
+                target=self._ship, args=(proc, link), name="rig-recorder-ship", daemon=True
+            )
             _start_small_stack(self._thread)
             return p
 
@@ -865,12 +565,12 @@ class Recorder:
             ),
         )
 
-    def _spawn_writer(self, context: _FileContext) -> tuple[subprocess.Popen[bytes], Link]:
+    def _spawn_writer(self, context: FileContext) -> tuple[subprocess.Popen[bytes], Connection]:
         """The writer process for a new recording, sent its set-up: the idle one of the
         previous recording when it is still alive, else a new ``python -m
-        rig.recorder_proc``. A new process starts Python and imports the mcap and zstd
+        rig.recording.writer_proc``. A new process starts Python and imports the mcap and zstd
         modules, about 0.1 s of CPU at whatever phase of the control loop (``time python
-        -c 'import rig.recorder_proc'``: 0.09-0.14 s); on the 2-vCPU VM that made
+        -c 'import rig.recording.writer_proc'``: 0.09-0.14 s); on the 2-vCPU VM that made
         the loop's p99 2-3 ms for half a second after an operator's start (BENCHMARKS.md,
         "transients"), so a process once started serves every later recording."""
         try:
@@ -901,8 +601,8 @@ class Recorder:
             raise InitializationError(self._error) from exc
         return proc, link
 
-    def _new_writer(self) -> tuple[subprocess.Popen[bytes], Link]:
-        """Start ``python -m rig.recorder_proc`` on its end of a new socket pair."""
+    def _new_writer(self) -> tuple[subprocess.Popen[bytes], Connection]:
+        """Start ``python -m rig.recording.writer_proc`` on its end of a new socket pair."""
         ours, theirs = socket.socketpair()
         try:
             proc = subprocess.Popen(
@@ -919,7 +619,7 @@ class Recorder:
             theirs.close()
         self._writer_rt = self._keep_off_loop_cpus(proc.pid)
         self.writer_pid = proc.pid
-        return proc, Link(ours)
+        return proc, Connection(ours.detach())
 
     def close(self, timeout_s: float = 30.0) -> RecorderStatus:
         """Stop recording (see :meth:`stop`) and end the idle writer process; returns
@@ -937,7 +637,7 @@ class Recorder:
         """Stop accepting, write what is queued, finish the file; returns the status.
 
         Safe to call when not recording. Raises :class:`OperationError` only if the
-        writer thread does not finish within ``timeout_s`` [s].
+        shipper thread does not finish within ``timeout_s`` [s].
         """
         with self._lock:
             self._accepting = False
@@ -979,51 +679,8 @@ class Recorder:
         """True while pushes are accepted."""
         return self._accepting
 
-    # ------------------------------------------------------------------ writer thread
-    def _run(self, stream: IO[bytes], context: _FileContext) -> None:
-        gap = self._gap_wait if self._phase is not None else None
-        file = _McapFile(self.config, self.channels, stream, context, self._counters, gap)
-        try:
-            file.open()
-            self._drain(file)
-            file.close(self._dropped)
-            self._state = "stopped"
-        except Exception as exc:  # any failure stops the recording, never raises out
-            self._accepting = False
-            self._error = f"write error on {context.path}: {type(exc).__name__}: {exc}"
-            self._state = "failed"
-            file.abandon()
-
-    def _drain(self, file: _McapFile) -> None:
-        """The writer thread's loop: encode and write queued messages until stopped."""
-        cfg = self.config
-        queue = self._queue
-        popleft = queue.popleft
-        write = file.write
-        batch_max = cfg.writer_batch
-        yield_s = cfg.writer_yield_s
-        sleep = time.sleep
-        gap = file.gap
-        while True:
-            batch = 0
-            while queue and batch < batch_max:
-                if gap is not None:
-                    gap()
-                cid, t_ns, values = popleft()
-                batch += 1
-                write(cid, t_ns, values)
-            file.tick(self._dropped, len(queue))
-            if not queue:
-                if self._stop_requested:
-                    return
-                sleep(cfg.poll_interval_s)
-            elif yield_s:
-                # Give the GIL away: a control loop waking now would otherwise wait up to
-                # sys.getswitchinterval() (5 ms by default) for this thread to let go.
-                sleep(yield_s)
-
     # ------------------------------------------------------------------ shipper thread
-    def _ship(self, proc: subprocess.Popen[bytes], link: Link) -> None:
+    def _ship(self, proc: subprocess.Popen[bytes], link: Connection) -> None:
         """The shipper thread (writer process mode): batches of queued tuples go to the
         writer process, its counter reports come back into :meth:`status`."""
         queue = self._queue
@@ -1046,7 +703,7 @@ class Recorder:
                         gap()
                     items = [popleft() for _ in range(min(len(queue), batch_max))]
                     link.send_bytes(self._pickle_batch(items))
-                for msg in link.poll():
+                for msg in recv_ready(link):
                     self._take_report(msg)
                 if self._state == "failed":
                     return
@@ -1091,7 +748,7 @@ class Recorder:
     def _take_report(self, msg: Any) -> str:
         """Copy a writer process report into the counters; returns its state."""
         _, state, error, written, durable, invalid, chunks, nbytes, last_invalid = msg
-        c = _Counters()
+        c = Counters()
         c.written, c.durable, c.invalid = written, durable, invalid
         c.chunks, c.bytes, c.last_invalid = chunks, nbytes, last_invalid
         self._counters = c  # one assignment: status() sees a consistent snapshot
@@ -1101,25 +758,27 @@ class Recorder:
             self._state = "failed"
         return str(state)
 
-    def _await_end(self, link: Link) -> None:
+    def _await_end(self, link: Connection) -> None:
         """After ``stop``: wait for the writer's last report (bounded by stop's timeout)."""
         deadline = time.monotonic() + self._stop_timeout_s
         while True:
             left = deadline - time.monotonic()
             if left <= 0:
                 raise EOFError(f"no final report within {self._stop_timeout_s} s")
-            msg = link.recv(left)
+            msg = recv_within(link, left)
             if msg is not None and self._take_report(msg) in ("stopped", "failed"):
                 if self._state != "failed":
                     self._state = "stopped"
                 return
 
-    def _writer_lost(self, proc: subprocess.Popen[bytes], link: Link, exc: BaseException) -> None:
+    def _writer_lost(
+        self, proc: subprocess.Popen[bytes], link: Connection, exc: BaseException
+    ) -> None:
         """The socket broke: take the writer's last reports (a failed one says why),
         else report the writer process as lost."""
         self._accepting = False
         with contextlib.suppress(OSError, EOFError):
-            while (msg := link.recv(0.5)) is not None:
+            while (msg := recv_within(link, 0.5)) is not None:
                 self._take_report(msg)
         if self._state == "failed":
             return
@@ -1153,7 +812,7 @@ class Recorder:
         return (phase[0](), phase[1]) if phase is not None else (0, 0)
 
 
-def _end_writer(proc: subprocess.Popen[bytes], link: Link, timeout_s: float) -> None:
+def _end_writer(proc: subprocess.Popen[bytes], link: Connection, timeout_s: float) -> None:
     """Close the socket to a writer process (it finishes and exits on end of file) and
     reap it; killed after ``timeout_s`` [s]."""
     link.close()
@@ -1220,251 +879,3 @@ def wait_for_gap(
 _CYCLE_POLL_S: Final = 1e-4
 """How often a waiting thread looks again whether a long cycle has ended [s] (each look
 takes the GIL, so not more often than the loop's switch interval)."""
-
-
-@dataclass(frozen=True)
-class _FileContext:
-    path: Path
-    tag: str
-    dbc_text: str | None
-    resolved_config: Mapping[str, Any] | None
-
-
-class _Counters:
-    """The writer's counters; written by one thread only (the writer thread, the writer
-    process, or the shipper thread copying the writer process's reports)."""
-
-    __slots__ = ("bytes", "chunks", "durable", "invalid", "last_invalid", "written")
-
-    def __init__(self) -> None:
-        self.written = 0
-        self.durable = 0
-        self.invalid = 0
-        self.chunks = 0
-        self.bytes = 0
-        self.last_invalid = ""
-
-
-def _encoder_for(spec: ChannelSpec) -> Callable[[int, tuple[Any, ...]], bytes]:
-    return _encode_frame if spec.kind == "frame" else _record_encoder(spec.fields)
-
-
-class _McapFile:
-    """One recording being written (not thread-safe: the writer thread or the writer
-    process only). ``gap``, when given, is called before every message and every chunk
-    close (the writer thread's alignment to the control loop)."""
-
-    def __init__(
-        self,
-        config: RecorderConfig,
-        specs: Sequence[ChannelSpec],
-        stream: IO[bytes],
-        context: _FileContext,
-        counters: _Counters,
-        gap: Callable[[], None] | None = None,
-    ) -> None:
-        self.config = config
-        self.specs = tuple(specs)
-        self.stream = stream
-        self.context = context
-        self.c = counters
-        self.gap = gap
-        self.writer = Writer(
-            stream,
-            chunk_size=2**62,  # chunks are closed by _close_chunk, never by the library
-            compression=_COMPRESSION[config.compression],
-            index_types=IndexType.ALL
-            if config.message_index
-            else IndexType.CHUNK | IndexType.ATTACHMENT | IndexType.METADATA,
-        )
-        _use_fast_chunks(self.writer)
-        self.mcap_ids: list[int] = [0]
-        self.encoders: list[Callable[[int, tuple[Any, ...]], bytes] | None] = [None]
-        for spec in self.specs:
-            self.encoders.append(_encoder_for(spec))
-        self.status_id = 0
-        self.chunk_bytes = 0
-        self.chunk_messages = 0
-        self.last_t_ns: int | None = None
-        self.last_flush = self.last_status = time.monotonic()
-
-    def open(self) -> None:
-        """Start the file; called on the thread that then writes and closes it."""
-        _use_zstd_level(self.config.zstd_level)  # this thread's chunks, at this level
-        ctx, w = self.context, self.writer
-        w.start(profile="", library="rig.recorder")
-        schema_ids: dict[tuple[str, str], int] = {}
-        for spec in self.specs:
-            data = json.dumps(spec.schema, sort_keys=False)
-            key = (spec.schema_name, data)
-            if key not in schema_ids:
-                schema_ids[key] = w.register_schema(
-                    name=spec.schema_name, encoding="jsonschema", data=data.encode()
-                )
-            meta = dict(spec.metadata)
-            meta["fields"] = ",".join(spec.fields)
-            self.mcap_ids.append(
-                w.register_channel(
-                    topic=spec.topic,
-                    message_encoding="json",
-                    schema_id=schema_ids[key],
-                    metadata=meta,
-                )
-            )
-        status_schema = _record_schema(
-            RECORDER_STATUS_SCHEMA, _RECORDER_STATUS_FIELDS, "The recorder's own counters"
-        )
-        sid = w.register_schema(
-            name=RECORDER_STATUS_SCHEMA,
-            encoding="jsonschema",
-            data=json.dumps(status_schema).encode(),
-        )
-        self.status_id = w.register_channel(
-            topic=RECORDER_STATUS_TOPIC,
-            message_encoding="json",
-            schema_id=sid,
-            metadata={"fields": ",".join(f.name for f in _RECORDER_STATUS_FIELDS)},
-        )
-        now_wall = time.time_ns()
-        w.add_metadata(
-            RECORDING_METADATA,
-            {
-                "started_wall_ns": str(now_wall),
-                "started_monotonic_ns": str(time.monotonic_ns()),
-                "host": socket.gethostname(),
-                "tag": ctx.tag,
-                "file": ctx.path.name,
-                "recorder_config": json.dumps(dataclasses.asdict(self.config)),
-            },
-        )
-        if ctx.resolved_config is not None:
-            flat: dict[str, str] = {}
-            _flatten("", ctx.resolved_config, flat)
-            w.add_metadata(CONFIG_METADATA, flat)
-            w.add_attachment(
-                create_time=now_wall,
-                log_time=now_wall,
-                name=CONFIG_ATTACHMENT,
-                media_type="application/json",
-                data=json.dumps(ctx.resolved_config, indent=2, default=str).encode(),
-            )
-        if ctx.dbc_text is not None:
-            w.add_attachment(
-                create_time=now_wall,
-                log_time=now_wall,
-                name=DBC_ATTACHMENT,
-                media_type="text/plain",
-                data=ctx.dbc_text.encode(),
-            )
-        self.stream.flush()
-        self.c.bytes = self.stream.tell()
-
-    def write(self, cid: int, t_ns: int, values: tuple[Any, ...]) -> None:
-        """Encode and add one message; a bad one is counted in ``invalid``, not raised.
-        Closes the chunk when it has reached ``chunk_size``. Write errors raise."""
-        c = self.c
-        try:
-            if not (0 < cid < len(self.mcap_ids)):
-                raise ValueError(f"unknown channel id {cid!r}")
-            if type(t_ns) is not int or not (0 <= t_ns < 1 << 64):
-                raise ValueError(f"time stamp {t_ns!r} is not an integer in [0, 2**64) ns")
-            encoder = self.encoders[cid]
-            assert encoder is not None
-            data = encoder(t_ns, values)
-        except Exception as exc:  # a bad message is counted, not fatal
-            c.invalid += 1
-            c.last_invalid = f"channel {cid!r}: {type(exc).__name__}: {exc}"
-            return
-        self.writer.add_message(self.mcap_ids[cid], t_ns, data, t_ns)
-        c.written += 1
-        self.chunk_messages += 1
-        self.last_t_ns = t_ns
-        self.chunk_bytes += _MESSAGE_RECORD_OVERHEAD + len(data)
-        if self.chunk_bytes >= self.config.chunk_size:
-            if self.gap is not None:
-                self.gap()
-            self._close_chunk()
-
-    def tick(self, dropped: int, queue_depth: int) -> None:
-        """Write the status message and close a chunk that waited ``flush_interval_s``,
-        when due."""
-        now = time.monotonic()
-        cfg = self.config
-        if now - self.last_status >= cfg.status_interval_s:
-            self._write_status(dropped, queue_depth)
-            self.last_status = now
-        if self.chunk_bytes and now - self.last_flush >= cfg.flush_interval_s:
-            if self.gap is not None:
-                self.gap()
-            self._close_chunk()
-
-    def next_tick_s(self) -> float:
-        """Seconds until :meth:`tick` has something to do (at most the status period)."""
-        cfg = self.config
-        now = time.monotonic()
-        due = self.last_status + cfg.status_interval_s
-        if self.chunk_bytes:
-            due = min(due, self.last_flush + cfg.flush_interval_s)
-        return max(0.0, due - now)
-
-    def _close_chunk(self) -> None:
-        """Close the open chunk and hand it to the OS (and to disk when fsync is on)."""
-        self.writer.flush()  # type: ignore[no-untyped-call]
-        if self.config.fsync:
-            os.fsync(self.stream.fileno())
-        c = self.c
-        c.chunks += 1
-        c.durable += self.chunk_messages
-        c.bytes = self.stream.tell()
-        self.chunk_bytes = 0
-        self.chunk_messages = 0
-        self.last_flush = time.monotonic()
-
-    def _write_status(self, dropped: int, queue_depth: int) -> None:
-        if self.last_t_ns is None:
-            return
-        c = self.c
-        data = _ENCODER.encode(
-            {
-                "written": c.written,
-                "dropped": dropped,
-                "invalid": c.invalid,
-                "queue_depth": queue_depth,
-            }
-        ).encode()
-        self.writer.add_message(self.status_id, self.last_t_ns, data, self.last_t_ns)
-        self.chunk_bytes += _MESSAGE_RECORD_OVERHEAD + len(data)
-
-    def close(self, dropped: int) -> None:
-        """Write the last status, the summary and the footer; close the file."""
-        c = self.c
-        self._write_status(dropped, 0)
-        self.writer.add_metadata(
-            SUMMARY_METADATA,
-            {
-                "written": str(c.written),
-                "dropped": str(dropped),
-                "invalid": str(c.invalid),
-                "last_invalid": c.last_invalid,
-                "stopped_wall_ns": str(time.time_ns()),
-            },
-        )
-        if self.chunk_bytes:
-            c.chunks += 1
-        self.writer.finish()  # type: ignore[no-untyped-call]
-        c.durable = c.written
-        self.stream.flush()
-        if self.config.fsync:
-            os.fsync(self.stream.fileno())
-        c.bytes = self.stream.tell()
-        self.stream.close()
-
-    def abandon(self) -> None:
-        """Close the file after a failure, ignoring further errors."""
-        try:
-            self.stream.close()
-        except Exception:  # the stream is already broken; nothing more to report
-            raw = getattr(self.stream, "raw", None)
-            if raw is not None:
-                with contextlib.suppress(OSError):
-                    raw.close()

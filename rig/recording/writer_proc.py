@@ -1,17 +1,26 @@
-"""The MCAP writer process: ``python -m rig.recorder_proc FD``.
+"""The MCAP writer process: ``python -m rig.recording.writer_proc FD``.
 
-Started by :meth:`rig.recorder.Recorder.start` when ``[recorder] writer = "process"``
-(the default). ``FD`` is its end of a socket pair (:mod:`rig.recorder_link`). It
-receives the set-up, then batches of ``(channel_id, t_ns, values)`` tuples, and does
-all the work the recording process must not do on its own GIL: JSON encoding, MCAP
-records, chunk compression, file writes and fsync. It reports its counters back after
-every chunk and at least every ``status_interval_s``.
+Started by :meth:`rig.recording.recorder.Recorder.start`. ``FD`` is its end of a
+socket pair, used as a :class:`multiprocessing.connection.Connection` (each message
+one pickled object). It receives the set-up, then batches of ``(channel_id, t_ns,
+values)`` tuples, and does all the work the recording process must not do on its own
+GIL: encoding, MCAP records (:class:`rig.recording.mcapfile.McapFile`), chunk
+compression, file writes and fsync. It reports its counters back after every chunk
+and at least every ``status_interval_s``.
+
+Messages
+    recording process -> writer: ``("setup", RecorderConfig, tuple[ChannelSpec, ...],
+    FileContext)`` first; ``("batch", dropped, queue_depth, loop_t0_ns,
+    loop_period_ns, [(channel_id, t_ns, values), ...])`` (the loop's phase, 0 0 when
+    not aligned); ``("stop", dropped)`` last.
+    writer -> recording process: ``("status", state, error, written, durable,
+    invalid, chunks, bytes, last_invalid)``.
 
 Each batch carries the control loop's phase (deadline 0 and period on the system-wide
-monotonic clock); the writer then encodes and closes chunks only in the gap between
-two cycles, like the writer thread (:meth:`rig.recorder.Recorder.align_to_loop`). On
-the 2-vCPU development machines, work on one CPU while the loop wakes on the other
-delays the loop measurably even when the two share nothing (BENCHMARKS.md).
+monotonic clock); the writer then encodes and closes chunks only in the gap between two cycles
+(:meth:`rig.recording.recorder.Recorder.align_to_loop`). On the 2-vCPU development
+machines, work on one CPU while the loop wakes on the other delays the loop
+measurably even when the two share nothing (BENCHMARKS.md).
 
 A recording ends when it receives ``stop`` (it finishes the file and reports
 ``stopped``) or when the recording process goes away (end of file on the socket: it
@@ -33,22 +42,18 @@ import signal
 import socket
 import sys
 import time
+from multiprocessing.connection import Connection
 from typing import Any, Final
 
-from roller_rig.rig.recording.link import Link
-from roller_rig.rig.recording.recorder import (
-    RecorderConfig,
-    _Counters,
-    _FileContext,
-    _McapFile,
-    wait_for_gap,
-)
+from roller_rig.rig.recording.mcapfile import Counters, FileContext, McapFile
+from roller_rig.rig.recording.recorder import recv_within, wait_for_gap
+from roller_rig.rig.recording.settings import RecorderConfig
 
 _REPORT_S: Final = 0.02
 """Longest time between two counter reports while messages arrive [s]."""
 
 
-def _report(link: Link, state: str, error: str, c: _Counters) -> None:
+def _report(link: Connection, state: str, error: str, c: Counters) -> None:
     """Send the counters; a vanished recording process is not an error here."""
     with contextlib.suppress(OSError):
         link.send(
@@ -66,30 +71,34 @@ def _report(link: Link, state: str, error: str, c: _Counters) -> None:
         )
 
 
-def _linger(link: Link, timeout_s: float = 300.0) -> None:
+def _linger(link: Connection, timeout_s: float = 300.0) -> None:
     """Read and discard until the recording process closes its end (at most
     ``timeout_s`` [s]): closing a Unix socket with unread data in it resets the
     connection, and the peer would lose the report just sent. The recording process
     closes as soon as its shipper thread has read the report, which may take seconds
     when the process's other threads keep the GIL busy; if it dies, its end closes."""
-    with contextlib.suppress(OSError):
-        link.sock.shutdown(socket.SHUT_WR)
-        link.drain(timeout_s)
+    deadline = time.monotonic() + timeout_s
+    with contextlib.suppress(OSError, EOFError):
+        with socket.socket(fileno=os.dup(link.fileno())) as sock:
+            sock.shutdown(socket.SHUT_WR)
+        while (left := deadline - time.monotonic()) > 0:
+            if link.poll(left):
+                link.recv_bytes()
 
 
-def serve_all(link: Link) -> int:
+def serve_all(link: Connection) -> int:
     """Serve recordings one after the other until the recording process closes its end
     (exit status 0) or a recording fails (its status). The first set-up's
     ``writer_nice`` applies to the process from then on."""
     niced = False
     while True:
         try:
-            setup = link.recv(None)
+            setup = link.recv()
         except EOFError:
             return 0  # no further recording
         if not (isinstance(setup, tuple) and len(setup) == 4 and setup[0] == "setup"):
             sys.stderr.write(
-                f"rig.recorder_proc: expected a set-up message, got {setup!r:.200}\n"
+                f"rig.recording.writer_proc: expected a set-up message, got {setup!r:.200}\n"
             )
             return 2
         config = setup[1]
@@ -102,15 +111,15 @@ def serve_all(link: Link) -> int:
             return code
 
 
-def serve(link: Link, setup: tuple[Any, ...]) -> int:
+def serve(link: Connection, setup: tuple[Any, ...]) -> int:
     """Run one recording from its set-up message to the end; returns the exit status
     (0: the file is finished and ``stopped`` reported)."""
     _, config, specs, context = setup
-    assert isinstance(config, RecorderConfig) and isinstance(context, _FileContext)
-    counters = _Counters()
+    assert isinstance(config, RecorderConfig) and isinstance(context, FileContext)
+    counters = Counters()
     dropped = depth = 0
     try:
-        stream = open(context.path, "wb")  # noqa: SIM115 - closed by _McapFile
+        stream = open(context.path, "wb")  # noqa: SIM115 - closed by McapFile
     except OSError as exc:
         _report(link, "failed", f"cannot create {context.path}: {exc}", counters)
         _linger(link)
@@ -122,7 +131,7 @@ def serve(link: Link, setup: tuple[Any, ...]) -> int:
     def gap() -> None:
         wait_for_gap(phase[0], phase[1], after, before)
 
-    file = _McapFile(config, specs, stream, context, counters, gap)
+    file = McapFile(config, specs, stream, context, counters, gap)
     try:
         file.open()
         _report(link, "recording", "", counters)
@@ -130,7 +139,7 @@ def serve(link: Link, setup: tuple[Any, ...]) -> int:
         reported = time.monotonic()
         while True:
             try:
-                msg: Any = link.recv(file.next_tick_s())
+                msg: Any = recv_within(link, file.next_tick_s())
             except EOFError:
                 break  # the recording process is gone: finish what we have
             if msg is not None:
@@ -170,15 +179,15 @@ def _drop_realtime() -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Entry point: ``python -m rig.recorder_proc FD``."""
+    """Entry point: ``python -m rig.recording.writer_proc FD``."""
     args = sys.argv[1:] if argv is None else argv
     if len(args) != 1 or not args[0].isdigit():
-        sys.stderr.write("usage: python -m rig.recorder_proc FD (started by rig.recorder)\n")
+        sys.stderr.write("usage: python -m rig.recording.writer_proc FD (started by Recorder)\n")
         return 2
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
     _drop_realtime()
-    link = Link(socket.socket(fileno=int(args[0])))
+    link = Connection(int(args[0]))
     try:
         return serve_all(link)
     finally:

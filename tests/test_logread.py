@@ -11,7 +11,7 @@ from roller_rig.rig.errors import LogFormatError
 from roller_rig.rig.recording import reader as logread
 from roller_rig.rig.recording.recorder import SUMMARY_METADATA, Field, Recorder, RecorderConfig
 
-T0 = 1_700_000_000_000_000_000
+T0 = time.monotonic_ns()  # the producers' clock [ns]
 
 
 def _small_recording(path: Path, n: int = 400) -> list[tuple[int, float]]:
@@ -32,18 +32,19 @@ def _small_recording(path: Path, n: int = 400) -> list[tuple[int, float]]:
     rec.push(flt, T0 + 6, ("E2E", "counter jump"))
     rec.push(tid, T0 + 7, ("RUNNING", "FAULT", "E2E"))
     assert rec.stop().state == "stopped"
-    return sent
+    off = logread.epoch_offset_ns(logread.read_info(path).metadata)
+    return [(t + off, x) for t, x in sent]  # the log times: Unix epoch
 
 
 def test_info_of_a_complete_recording(tmp_path: Path) -> None:
     path = tmp_path / "c.mcap"
-    _small_recording(path)
+    sent = _small_recording(path)
     info = logread.read_info(path)
     assert info.complete and info.truncated_reason == ""
     by_topic = {c.topic: c for c in info.channels}
     assert by_topic["/a"].count == 400 and by_topic["/can/rx"].count == 400
     assert by_topic["/a"].fields == ("i", "x")
-    assert by_topic["/a"].first_ns == T0 and by_topic["/a"].last_ns == T0 + 399_000_000
+    assert by_topic["/a"].first_ns == sent[0][0] and by_topic["/a"].last_ns == sent[-1][0]
     assert by_topic["/can/rx"].is_frame_channel
     assert by_topic["/can/rx"].metadata == {"bus": "can0", "direction": "rx"}
     assert info.duration_s == pytest.approx(0.399)
@@ -85,7 +86,10 @@ def test_drops_of_a_recording_that_did_not_stop_cleanly(tmp_path: Path) -> None:
     rec.start(path)
     for i in range(3000):
         rec.push(cid, T0 + i, (float(i),))
-    time.sleep(0.3)  # status messages with the drop count land in closed chunks
+    # status messages with the final drop count land in closed chunks
+    deadline = time.monotonic() + 30.0
+    while rec.status().chunks < 4 and time.monotonic() < deadline:
+        time.sleep(0.005)
     final = rec.stop()
     assert final.dropped > 0
     data = path.read_bytes()
@@ -122,3 +126,63 @@ def test_errors_name_the_problem(tmp_path: Path) -> None:
         logread.read_info(bad)
     with pytest.raises(LogFormatError, match="cannot open"):
         logread.read_info(tmp_path / "missing.mcap")
+
+
+def test_the_index_path_gives_what_the_library_reader_gives(tmp_path: Path) -> None:
+    """rig.recording.fixed_read's contract: the log times and payloads of a fixed-layout
+    topic, in file order, exactly as the library's iter_messages yields them; and
+    scan_log through the indexes gives the columns, counts and attachments of the
+    record-by-record walk."""
+    import numpy as np
+    from mcap.reader import make_reader
+
+    from roller_rig.rig.recording.fixed_read import fixed_payloads
+
+    rec = Recorder(RecorderConfig(chunk_size=2048), resolved_config={"k": 1})
+    fields = [Field("a"), Field("n", "integer"), Field("ok", "boolean")]
+    fix = rec.register_fixed_channel("/f", "rig/msg/F", fields)
+    other = rec.register_channel("/j", "t.J", ["x", "y"])
+    fid = rec.register_frame_channel("/can/rx")
+    tid = rec.register_transition_channel()
+    path = tmp_path / "mix.mcap"
+    rec.start(path)
+    for i in range(3000):
+        t = T0 + i * 1_000_000
+        rec.push(other, t, (i * 0.5, -i))
+        if i % 7:  # not in every cycle: chunks without some messages of /f
+            rec.push(fix, t + 1, (i * 0.25, i, i % 2 == 0))
+        rec.push_frame(fid, t, 0x100, False, False, False, 2, b"\x01\x02")
+    rec.push(tid, T0 + 5, ("READY", "RUNNING", "enable"))
+    assert rec.stop().state == "stopped"
+    with path.open("rb") as fh:
+        reader = make_reader(fh)
+        summary = reader.get_summary()
+        want = [
+            (m.log_time, m.data) for _, _, m in reader.iter_messages(["/f"], log_time_order=False)
+        ]
+        cid = next(c.id for c in summary.channels.values() if c.topic == "/f")
+        got = fixed_payloads(fh, summary, cid, len(want[0][1]))
+    assert got is not None and len(summary.chunk_indexes) > 20
+    times, joined = got
+    assert times.tolist() == [t for t, _ in want]
+    assert joined == b"".join(d for _, d in want)
+    cols = {"/f": {"a": "float", "n": "float", "ok": "bool"}}
+    fast = logread.scan_log(path, columns=cols)
+    walk = logread.scan_log(path, ["/j"], columns=cols)  # asking for messages: the walk
+    assert walk.messages["/j"] and not fast.messages
+    for f in cols["/f"]:
+        assert np.array_equal(fast.columns["/f"].values[f], walk.columns["/f"].values[f])
+    assert np.array_equal(fast.columns["/f"].t_ns, walk.columns["/f"].t_ns)
+    assert fast.attachments == walk.attachments and fast.info.drops == walk.info.drops == 0
+    assert [(c.topic, c.count) for c in fast.info.channels] == [
+        (c.topic, c.count) for c in walk.info.channels
+    ]
+    assert fast.info.transitions == walk.info.transitions and len(fast.info.transitions) == 1
+    assert (fast.info.start_ns, fast.info.end_ns) == (walk.info.start_ns, walk.info.end_ns)
+    # a killed writer's file (no footer) is walked, and says so
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+    part = logread.scan_log(cut, columns=cols)
+    assert not part.info.complete and part.info.truncated_reason
+    n = part.columns["/f"].t_ns.size
+    assert 0 < n < times.size and part.columns["/f"].t_ns.tolist() == times[:n].tolist()

@@ -95,6 +95,30 @@ COMPONENT_SECTIONS = {
 """Override section -> the [files] key of the component file whose table it is."""
 
 # Topics of the recording (docs/logging.md, "The daemon's channels").
+TOPIC_CYCLE = "/ctrl/cycle"
+"""The controller's inputs and outputs of each cycle, one fixed-layout (CDR) message:
+what replay reads (rig/tools/replay.py)."""
+CYCLE_SCHEMA = "rig/msg/ControlCycle"
+CYCLE_FIELDS: tuple[Field, ...] = (
+    Field("y_f", unit="m", description="lateral displacement given to the controller, front"),
+    Field("psi_f", unit="rad", description="yaw angle given to the controller, front"),
+    Field("y_r", unit="m", description="lateral displacement given to the controller, rear"),
+    Field("psi_r", unit="rad", description="yaw angle given to the controller, rear"),
+    Field("y_ref_f", unit="m", description="reference after the slew limit, front"),
+    Field("y_ref_r", unit="m", description="reference after the slew limit, rear"),
+    Field("tau_f", unit="N m", description="torque sent, front"),
+    Field("tau_r", unit="N m", description="torque sent, rear"),
+    Field("torque_limit", unit="N m", description="safety torque limit"),
+    Field("integrator_f", unit="rad", description="outer PI integrator, front"),
+    Field("derivative_f", unit="rad/s", description="filtered yaw rate, front"),
+    Field("integrator_r", unit="rad", description="outer PI integrator, rear"),
+    Field("derivative_r", unit="rad/s", description="filtered yaw rate, rear"),
+    Field("t_mono_ns", "integer", "ns", "the cycle's deadline on the monotonic clock"),
+    Field("controller_active", "boolean", description="the controller's enable flag"),
+    Field("valid_f", "boolean", description="controller inputs finite, front"),
+    Field("valid_r", "boolean", description="controller inputs finite, rear"),
+)
+"""Fields of :data:`TOPIC_CYCLE`, in message order (float64, int64, bool: no padding)."""
 TOPIC_CAN_RX = "/can/rx"
 TOPIC_CAN_TX = "/can/tx"
 TOPIC_LASER = "/meas/laser"
@@ -581,6 +605,29 @@ class DaemonCycle:
         sent = self.command
         push(d.ch_torque, t_ns, (sent.tau_f, sent.tau_r, out.torque_limit_Nm))
         push(
+            d.ch_cycle,
+            t_ns,
+            (
+                m.y_f,
+                m.psi_f,
+                m.y_r,
+                m.psi_r,
+                y_f,
+                y_r,
+                sent.tau_f,
+                sent.tau_r,
+                out.torque_limit_Nm,
+                f.integrator,
+                f.derivative,
+                b.integrator,
+                b.derivative,
+                t_ns,
+                out.controller_active,
+                f.valid,
+                b.valid,
+            ),
+        )
+        push(
             d.ch_state,
             t_ns,
             (
@@ -791,6 +838,7 @@ class Daemon:
             ],
             description="Safety state machine output and watchdog inputs",
         )
+        self.ch_cycle = rec.register_fixed_channel(TOPIC_CYCLE, CYCLE_SCHEMA, CYCLE_FIELDS)
         self.ch_transitions = rec.register_transition_channel(TOPIC_TRANSITIONS)
         self.ch_faults = rec.register_fault_channel(TOPIC_FAULTS)
         self.ch_timing = rec.register_channel(

@@ -696,11 +696,15 @@ class Recorder:
         if priority:
             results.append(set_sched_fifo(priority, "recorder shipper thread"))
         self.ship_rt_results = (*self._writer_rt, *results)
+        told = 0  # the drop count the writer process was last sent
         try:
             while True:
-                if queue:
+                if queue or self._dropped != told:
+                    # (an empty batch tells the writer a drop count that grew meanwhile,
+                    # so its status messages in the file have it)
                     if gap is not None:
                         gap()
+                    told = self._dropped
                     items = [popleft() for _ in range(min(len(queue), batch_max))]
                     link.send_bytes(self._pickle_batch(items))
                 for msg in recv_ready(link):

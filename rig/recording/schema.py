@@ -27,10 +27,12 @@ import re
 import struct
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any, Final, Literal
+from typing import TYPE_CHECKING, Any, Final, Literal
 
-import numpy as np
 import orjson
+
+if TYPE_CHECKING:
+    import numpy as np
 
 CAN_FRAME_SCHEMA: Final = "rig.CanFrame"
 """Schema name of CAN frame channels (see :meth:`Recorder.register_frame_channel`)."""
@@ -265,6 +267,8 @@ class FixedLayout:
     @property
     def dtype(self) -> np.dtype[Any]:
         """A numpy structured dtype of one payload (float64, int64 and bool fields)."""
+        import numpy as np  # here: the writer process does not need numpy
+
         codes = {"float64": "<f8", "int64": "<i8", "bool": "?"}
         return np.dtype(
             {

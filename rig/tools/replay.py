@@ -1,8 +1,10 @@
 """Log replay: re-run the controller on a recording, and play its CAN frames onto a bus.
 
 Controller replay (``rig replay LOG.mcap``, docs/logging.md "Replay"). The daemon
-records, every cycle and with the same log time, the controller's inputs and outputs
-(rig/daemon.py, docs/logging.md "The daemon's channels"):
+records, every cycle, the controller's inputs and outputs in one fixed-layout message
+on ``/ctrl/cycle`` (rig/daemon/daemon.py ``CYCLE_FIELDS``; the whole topic decodes in
+one numpy call). Recordings without that channel (older ones) are read from the
+channels that carry the same values, every cycle with the same log time:
 
 * ``/meas/laser``   y_f, psi_f, y_r, psi_r: the measurement given to the controller;
 * ``/ref/lateral``  y_ref_f, y_ref_r: the reference after the slew limit;
@@ -67,6 +69,7 @@ from roller_rig.control.cascade import (
     params_from_document,
     step_bridge,
 )
+from roller_rig.rig.daemon.daemon import TOPIC_CYCLE
 from roller_rig.rig.errors import ConfigError, LogFormatError
 from roller_rig.rig.recording import reader as logread
 
@@ -96,8 +99,15 @@ _FLAGS = ("controller_active", "valid_f", "valid_r")
 COLUMNS: dict[str, dict[str, str]] = {
     t: {f: "bool" if f in _FLAGS else "float" for f in names} for t, names in REQUIRED.items()
 }
-"""What :func:`load_replay_log` asks rig.logread.scan_log for: flags as bool, the rest as
-float64 (JSON null: NaN)."""
+"""What :func:`load_replay_log` asks rig.logread.scan_log for in a recording without
+:data:`TOPIC_CYCLE`: flags as bool, the rest as float64 (JSON null: NaN)."""
+
+CYCLE_COLUMNS: dict[str, dict[str, str]] = {
+    TOPIC_CYCLE: {
+        f: "bool" if f in _FLAGS else "float" for names in REQUIRED.values() for f in names
+    }
+}
+"""The same fields from the fixed-layout channel :data:`TOPIC_CYCLE`."""
 
 Array = npt.NDArray[np.float64]
 
@@ -107,14 +117,16 @@ Array = npt.NDArray[np.float64]
 class ReplayLog:
     """A recording's controller inputs and outputs, one row per cycle.
 
-    t_ns: log time of each cycle [ns] (the daemon's deadline on the monotonic clock).
+    t_ns: log time of each cycle [ns] (Unix epoch in recordings with the epoch time base,
+        the daemon's monotonic deadline in older ones).
     y_f, psi_f, y_r, psi_r: measurement [m, rad] (NaN where the log has null).
     y_ref_f, y_ref_r: reference after the slew limit [m].
     torque_limit: the safety torque limit [N m]; enabled: the controller's enable flag.
     tau_f, tau_r: the logged torque commands [N m].
     integrator_f/_r [rad], derivative_f/_r [rad/s], valid_f/_r: logged internals.
-    gap_before: True where one or more cycles are missing before this row (a message of
-        this cycle or of one before it is in some of the channels but not all).
+    gap_before: True where one or more cycles are missing before this row (from
+        /ctrl/cycle: a step of more than 1.5 median periods; from the older channels: a
+        message of this cycle or of one before it is in some of the channels but not all).
     params: the controller parameters of the recording (its resolved configuration).
     config: the resolved configuration document stored in the log.
     path: the file; dropped: the recorder's queue drops (None if unknown).
@@ -172,7 +184,32 @@ def load_replay_log(path: str | Path) -> ReplayLog:
     Raises :class:`LogFormatError` naming the missing channel(s), field or attachment.
     """
     p = Path(path)
-    # one pass: info, the needed fields column by column, attachments
+    # the fixed-layout channel (a complete file: through its indexes, that topic only)
+    scan = logread.scan_log(p, columns=CYCLE_COLUMNS)
+    topics = {c.topic: c for c in scan.info.channels}
+    cycle = topics.get(TOPIC_CYCLE)
+    if cycle is not None:
+        absent = [f for f in CYCLE_COLUMNS[TOPIC_CYCLE] if f not in cycle.fields]
+        if absent:
+            raise LogFormatError(f"{p}: channel {TOPIC_CYCLE} has no field(s) {', '.join(absent)}")
+        if cycle.count == 0:
+            raise LogFormatError(f"{p}: channel {TOPIC_CYCLE} holds no message")
+        got = scan.columns[TOPIC_CYCLE]
+        log = _join(
+            p,
+            dict.fromkeys(REQUIRED, got),
+            _log_params(p, scan),
+            _log_config(p, scan),
+            scan.info.drops,
+        )
+        # a dropped message is a whole missing cycle: a step of more than 1.5 periods
+        dt = np.diff(log.t_ns)
+        if dt.size:
+            gap = log.gap_before.copy()
+            gap[1:] |= dt > 1.5 * float(np.median(dt))
+            log = dataclasses.replace(log, gap_before=gap)
+        return log
+    # an older recording: one channel per kind, every cycle at the same log time
     scan = logread.scan_log(p, columns=COLUMNS)
     info = scan.info
     topics = {c.topic: c for c in info.channels}
@@ -190,6 +227,11 @@ def load_replay_log(path: str | Path) -> ReplayLog:
     empty = [t for t in REQUIRED if topics[t].count == 0]
     if empty:
         raise LogFormatError(f"{p}: channel(s) {', '.join(empty)} hold no message")
+    return _join(p, scan.columns, _log_params(p, scan), _log_config(p, scan), info.drops)
+
+
+def _log_config(p: Path, scan: logread.LogScan) -> dict[str, Any]:
+    """The resolved configuration stored in the recording (attachment config.json)."""
     raw = scan.attachments.get("config.json")
     if raw is None:
         raise LogFormatError(
@@ -202,9 +244,12 @@ def load_replay_log(path: str | Path) -> ReplayLog:
         raise LogFormatError(f"{p}: attachment config.json is not JSON: {exc}") from exc
     if not isinstance(config, dict):
         raise LogFormatError(f"{p}: attachment config.json is not a JSON object")
-    params = params_from_log_config(config, str(p))
+    return config
 
-    return _join(p, scan.columns, params, config, info.drops)
+
+def _log_params(p: Path, scan: logread.LogScan) -> ControllerParams:
+    """The controller parameters of the recording's stored configuration."""
+    return params_from_log_config(_log_config(p, scan), str(p))
 
 
 def _join(

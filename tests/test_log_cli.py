@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import time
 from pathlib import Path
 
 import can
@@ -10,6 +11,7 @@ import pytest
 
 from roller_rig.rig.cli import main
 from roller_rig.rig.cli.cmd_log import candump_line
+from roller_rig.rig.recording import reader as logread
 from roller_rig.rig.recording.recorder import Field, Recorder, RecorderConfig
 
 T0 = 1_436_509_052_249_713_000  # the candump example's time [ns]
@@ -25,7 +27,14 @@ FRAMES = [
 ]
 
 
-def _record(path: Path) -> None:
+def _stamp(t_ns: int) -> str:
+    """candump's time stamp of a log time [ns]."""
+    return f"({t_ns // 10**9}.{t_ns % 10**9 // 1000:06d})"
+
+
+def _record(path: Path) -> int:
+    """Record FRAMES and /laser; returns the log time (Unix epoch [ns]) of the first."""
+    m0 = time.monotonic_ns()  # the recorder's producers stamp on the monotonic clock
     rec = Recorder(RecorderConfig(chunk_size=2048))
     rx = rec.register_frame_channel("/can/rx", bus="vcan0", direction="rx")
     tx = rec.register_frame_channel("/can/tx", bus="vcan0", direction="tx")
@@ -38,12 +47,13 @@ def _record(path: Path) -> None:
     rec.start(path)
     for ch, dt, can_id, fd, ext, brs, esi, data in FRAMES:
         rec.push_frame(
-            rx if ch == "rx" else tx, T0 + dt, can_id, fd, ext, False, len(data), data, brs, esi
+            rx if ch == "rx" else tx, m0 + dt, can_id, fd, ext, False, len(data), data, brs, esi
         )
     for i in range(50):
-        rec.push(lz, T0 + i * 1_000_000, (0.001 * i, i % 3 == 0, i))
-    rec.push(tr, T0 + 10, ("DISABLED", "READY", "operator enable"))
+        rec.push(lz, m0 + i * 1_000_000, (0.001 * i, i % 3 == 0, i))
+    rec.push(tr, m0 + 10, ("DISABLED", "READY", "operator enable"))
     assert rec.stop().state == "stopped"
+    return m0 + logread.epoch_offset_ns(logread.read_info(path).metadata)
 
 
 def test_info_lists_channels_counts_drops_transitions(
@@ -75,7 +85,7 @@ def test_info_on_a_cut_file_says_truncated(
 
 def test_export_csv_round_trips(tmp_path: Path) -> None:
     path = tmp_path / "r.mcap"
-    _record(path)
+    t0 = _record(path)
     out = tmp_path / "laser.csv"
     assert (
         main(["log", "export", str(path), "--format", "csv", "--topic", "/laser", "-o", str(out)])
@@ -85,7 +95,7 @@ def test_export_csv_round_trips(tmp_path: Path) -> None:
         rows = list(csv.DictReader(fh))
     assert list(rows[0]) == ["t_ns", "y_f", "ok", "n"]
     assert len(rows) == 50
-    assert [int(r["t_ns"]) for r in rows] == [T0 + i * 1_000_000 for i in range(50)]
+    assert [int(r["t_ns"]) for r in rows] == [t0 + i * 1_000_000 for i in range(50)]
     assert [float(r["y_f"]) for r in rows] == [0.001 * i for i in range(50)]
     assert [r["ok"] for r in rows[:4]] == ["1", "0", "0", "1"]
     assert [int(r["n"]) for r in rows] == list(range(50))
@@ -93,11 +103,11 @@ def test_export_csv_round_trips(tmp_path: Path) -> None:
 
 def test_export_candump_is_read_by_python_can(tmp_path: Path) -> None:
     path = tmp_path / "r.mcap"
-    _record(path)
+    t0 = _record(path)
     out = tmp_path / "frames.log"
     assert main(["log", "export", str(path), "--format", "candump", "-o", str(out)]) == 0
     first = out.read_text().splitlines()[0]
-    assert first == "(1436509052.249713) vcan0 123#DEADBEEF R"
+    assert first == f"{_stamp(t0)} vcan0 123#DEADBEEF R"
     msgs = list(can.LogReader(str(out)))
     assert len(msgs) == len(FRAMES)
     for msg, (ch, dt, can_id, fd, ext, brs, esi, data) in zip(msgs, FRAMES, strict=True):
@@ -106,7 +116,7 @@ def test_export_candump_is_read_by_python_can(tmp_path: Path) -> None:
         assert (msg.is_fd, msg.is_extended_id) == (fd, ext)
         assert (msg.bitrate_switch, msg.error_state_indicator) == (brs, esi)
         assert msg.is_rx == (ch == "rx") and msg.channel == "vcan0"
-        assert msg.timestamp == pytest.approx((T0 + dt) * 1e-9, abs=1e-6)
+        assert msg.timestamp == pytest.approx((t0 + dt) * 1e-9, abs=1e-6)
     # python-can's own writer produces the same lines for these frames
     ref = tmp_path / "ref.log"
     with can.CanutilsLogWriter(str(ref)) as writer:
@@ -117,12 +127,12 @@ def test_export_candump_is_read_by_python_can(tmp_path: Path) -> None:
 
 def test_export_candump_of_one_topic(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     path = tmp_path / "r.mcap"
-    _record(path)
+    t0 = _record(path)
     assert main(["log", "export", str(path), "--format", "candump", "--topic", "/can/tx"]) == 0
     lines = capsys.readouterr().out.splitlines()
     assert lines == [
-        "(1436509052.249714) vcan0 7FF# T",
-        "(1436509052.249716) vcan0 101##1000102030405060708090A0B T",
+        f"{_stamp(t0 + 1_000)} vcan0 7FF# T",
+        f"{_stamp(t0 + 3_000)} vcan0 101##1000102030405060708090A0B T",
     ]
 
 

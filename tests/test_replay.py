@@ -134,7 +134,8 @@ def test_to_bus_keeps_order_and_timing(tmp_path: Path) -> None:
     gaps = [20.0, 5.0, 40.0, 10.0, 30.0, 15.0, 25.0]
     times = _frame_log(path, gaps)
     frames = recorded_frames(path)
-    assert [f.t_ns for f in frames] == times
+    off = logread.epoch_offset_ns(logread.read_info(path).metadata)  # log time: Unix epoch
+    assert [f.t_ns - off for f in frames] == times
     channel = f"replay{uuid.uuid4().hex[:8]}"
     got: list[tuple[float, can.Message]] = []
     with can.Bus(interface="virtual", channel=channel) as rx, \

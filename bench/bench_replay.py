@@ -1,34 +1,28 @@
-"""Replay speed in multiples of real time on the reference log (issue 6, target >= 100x).
+"""Replay speed in multiples of real time (target >= 100 x on a one-minute recording).
 
     .venv/bin/python bench/bench_replay.py [--repeat 5] [--log LOG.mcap] [--long K]
-                                           [--reader fast|mcap]
+                                           [--profile]
 
 Three figures per log, each the median over ``--repeat`` runs:
 
-* controller re-run: rig.replay.replay over an already loaded log (the controller
+* controller re-run: rig.tools.replay.replay over an already loaded log (the controller
   stepped cycle by cycle, the comparison with the logged commands);
-* load: rig.replay.load_replay_log (rig.logread's fast reader by default: it walks the
-  MCAP records with struct, decompresses and CRC-checks each chunk, and, when the
-  chunk is followed by MCAP message indexes of at least
-  rig.logread.INDEX_MIN_ENTRIES messages, reads only the records of the channels
-  replay needs through them; otherwise it walks every record, skipping the
-  messages of the channels replay does not need, CAN frames included, without decoding
-  them; then it decodes the five controller channels' messages with orjson and reads
-  the needed fields column by column);
-  ``--reader mcap`` loads through the mcap library's StreamReader and json instead;
+* load: rig.tools.replay.load_replay_log. On a recording with the fixed-layout channel
+  /ctrl/cycle it reads the library summary, then only that channel's messages through
+  the chunk and message indexes (rig.recording.fixed_read), decoded in one numpy call;
+  on an older recording (the committed reference) it walks every record with the mcap
+  library's StreamReader and decodes the five controller channels' JSON messages;
 * end to end: load plus re-run, in process.
 
-Without ``--log`` two logs are measured: the committed reference (recorded without
-message indexes) and the same recording re-recorded with rig.recorder.Recorder
-(writer thread, ``message_index = true``, the reference's chunking: one 16 MiB chunk
-per 10 s) under /tmp: the same channels, the same messages (payload bytes checked) at
-the same times; only the recorder's own /rig/recorder/status messages are its own.
-
-``--long K`` benchmarks a longer log built from the reference instead: K copies one
-after the other (written with the mcap library, 64 KiB zstd chunks as the recorder's
-default, under /tmp, not in git), once without and once with message indexes; between
-copies one extra /meas/laser message makes a gap, so each copy's controller state is
-re-seeded from the log and the replay stays exact.
+Without ``--log`` two logs are measured: the committed reference (an older recording:
+monotonic log times, no /ctrl/cycle, 2.15 s) and a long log in the recorder's current
+format built from K copies of it (``--long``, default 28: about one minute), written
+with the mcap library as the recorder writes (64 KiB zstd chunks, message indexes,
+Unix epoch log times, metadata ``rig.recording`` with the epoch offset) under /tmp:
+every message of the reference plus one /ctrl/cycle message per cycle with the same
+values; a 2 ms step between copies makes replay re-seed the controller state from the
+log, so the replay stays exact. ``--profile`` prints where the long log's load spends
+its time (cProfile, the ten largest cumulative entries).
 
 Speed = the log's duration / the wall time.
 """
@@ -36,156 +30,36 @@ Speed = the log's duration / the wall time.
 from __future__ import annotations
 
 import argparse
-import base64
-import functools
-import json
+import cProfile
+import io
+import pstats
 import statistics
 import tempfile
 import time
 from pathlib import Path
 
-from roller_rig.rig.recording import reader as logread
-from roller_rig.rig.tools import replay as replay_mod
-from roller_rig.rig.tools.replay import load_replay_log, replay
+from roller_rig.rig.daemon.daemon import CYCLE_FIELDS, CYCLE_SCHEMA, TOPIC_CYCLE
+from roller_rig.rig.recording.schema import (
+    RECORDING_METADATA,
+    TIME_BASE_EPOCH,
+    fixed_encoder,
+    fixed_layout,
+)
+from roller_rig.rig.tools.replay import TOPIC_TORQUE, load_replay_log, replay
 
 REFERENCE = Path(__file__).parents[1] / "tests" / "data" / "replay" / "reference.mcap"
+ONE_MINUTE_COPIES = 28
+"""Copies of the 2.15-s reference that make about a minute."""
 
 
-def rerecord(
-    src: Path,
-    out: Path,
-    *,
-    message_index: bool = True,
-    chunk_size: int = 16 * 1024 * 1024,
-    flush_interval_s: float = 10.0,
-) -> Path:
-    """Record the messages of the recording ``src`` again with rig.recorder.Recorder
-    (writer thread) into ``out``: the same channels (ids, topics, schemas, metadata),
-    the same message payloads at the same log times, in file order, the same
-    ``config.json`` and ``rig.dbc``; the recorder writes its own status channel
-    (/rig/recorder/status), whose messages in ``src`` are left out. Checks that every
-    payload reads back as the same JSON (keys in order, floats bit for bit: the
-    recorder's orjson may write a float in another form, 1e-05 as 1e-5); returns
-    ``out``."""
+def build_long_log(k: int, out: Path) -> Path:
+    """K copies of the reference log in the recorder's current format (see the module
+    docstring); returns ``out``."""
     from mcap.reader import make_reader
+    from mcap.writer import CompressionType, Writer
 
-    from roller_rig.rig.recording.recorder import (
-        CAN_FRAME_SCHEMA,
-        RECORDER_STATUS_TOPIC,
-        Field,
-        Recorder,
-        RecorderConfig,
-    )
-
-    with src.open("rb") as fh:
-        reader = make_reader(fh)
-        summary = reader.get_summary()
-        assert summary is not None
-        messages = [
-            (ch.id, m.log_time, m.data)
-            for _, ch, m in reader.iter_messages(log_time_order=False)
-            if ch.topic != RECORDER_STATUS_TOPIC
-        ]
-        attachments = {a.name: a.data for a in reader.iter_attachments()}
-    rec = Recorder(
-        RecorderConfig(
-            chunk_size=chunk_size,
-            flush_interval_s=flush_interval_s,
-            status_interval_s=60.0,
-            message_index=message_index,
-            writer="thread",
-            queue_capacity=10_000_000,
-        ),
-        dbc_text=attachments["rig.dbc"].decode() if "rig.dbc" in attachments else None,
-        resolved_config=json.loads(attachments["config.json"])
-        if "config.json" in attachments
-        else None,
-    )
-    ids: dict[int, int] = {}
-    fields: dict[int, list[str]] = {}
-    frames: set[int] = set()
-    for cid, ch in sorted(summary.channels.items()):
-        if ch.topic == RECORDER_STATUS_TOPIC:
-            continue
-        schema = summary.schemas[ch.schema_id]
-        meta = {k: v for k, v in ch.metadata.items() if k != "fields"}
-        if schema.name == CAN_FRAME_SCHEMA:
-            direction = "tx" if meta["direction"] == "tx" else "rx"
-            ids[cid] = rec.register_frame_channel(ch.topic, bus=meta["bus"], direction=direction)
-            frames.add(cid)
-            continue
-        doc = json.loads(schema.data)
-        fields[cid] = ch.metadata["fields"].split(",")
-        ids[cid] = rec.register_channel(
-            ch.topic,
-            schema.name,
-            [
-                Field(
-                    f,
-                    doc["properties"][f]["type"],
-                    description=doc["properties"][f].get("description", ""),
-                )
-                for f in fields[cid]
-            ],
-            description=doc.get("description", ""),
-            metadata=meta,
-        )
-    rec.start(out)
-    for cid, t, data in messages:
-        obj = json.loads(data)
-        if cid in frames:
-            ok = rec.push_frame(
-                ids[cid],
-                t,
-                obj["id"],
-                obj["is_fd"],
-                obj["is_extended"],
-                obj["is_error"],
-                obj["dlc"],
-                base64.b64decode(obj["data"]),
-                obj["bitrate_switch"],
-                obj["error_state_indicator"],
-            )
-        else:
-            ok = rec.push(ids[cid], t, tuple(obj.get(f) for f in fields[cid]))
-        assert ok, "the recorder refused a message"
-    status = rec.stop()
-    assert status.state == "stopped" and not status.invalid, status
-    with out.open("rb") as fh:
-        reader = make_reader(fh)
-        topic_of = {c.id: c.topic for c in summary.channels.values()}
-        got = [
-            (ch.topic, m.log_time, m.data)
-            for _, ch, m in reader.iter_messages(log_time_order=False)
-            if ch.topic != RECORDER_STATUS_TOPIC
-        ]
-    want = [(topic_of[c], t, d) for c, t, d in messages]
-    assert [(c, t) for c, t, _ in got] == [(c, t) for c, t, _ in want], "messages differ"
-    assert all(
-        _exact(json.loads(a)) == _exact(json.loads(b))
-        for (_, _, a), (_, _, b) in zip(got, want, strict=True)
-    ), "payloads differ"
-    return out
-
-
-def _exact(value: object) -> object:
-    """A JSON value with its floats as their hex form (so -0.0 != 0.0 and NaN == NaN)
-    and its objects as lists of items (so key order counts)."""
-    if isinstance(value, float):
-        return ("float", value.hex())
-    if isinstance(value, dict):
-        return [(k, _exact(v)) for k, v in value.items()]
-    if isinstance(value, list):
-        return [_exact(v) for v in value]
-    return value
-
-
-def build_long_log(k: int, out: Path, message_index: bool = False) -> Path:
-    """K copies of the reference log, shifted in time, with a gap between copies
-    (with MCAP message indexes after every chunk when ``message_index``)."""
-    from mcap.reader import make_reader
-    from mcap.writer import CompressionType, IndexType, Writer
-
+    ref = load_replay_log(REFERENCE)  # the controller's values per cycle
+    row_of = {int(t): i for i, t in enumerate(ref.t_ns)}
     with REFERENCE.open("rb") as fh:
         reader = make_reader(fh)
         summary = reader.get_summary()
@@ -195,16 +69,13 @@ def build_long_log(k: int, out: Path, message_index: bool = False) -> Path:
         metadata = [(m.name, dict(m.metadata)) for m in reader.iter_metadata()]
     first = min(t for _, t, _ in messages)
     span = max(t for _, t, _ in messages) - first + 1_000_000
-    laser = next(c.id for c in summary.channels.values() if c.topic == "/meas/laser")
-    laser_msg = next(d for cid, _, d in messages if cid == laser)
+    offset = time.time_ns() - first  # the copies' log times: Unix epoch from now
+    torque = next(c.id for c in summary.channels.values() if c.topic == TOPIC_TORQUE)
+    layout = fixed_layout(CYCLE_SCHEMA, CYCLE_FIELDS)
+    encode = fixed_encoder(layout)
     with out.open("wb") as fh:
-        w = Writer(
-            fh,
-            chunk_size=65536,
-            compression=CompressionType.ZSTD,
-            index_types=IndexType.ALL if message_index else IndexType.CHUNK,
-        )
-        w.start()
+        w = Writer(fh, chunk_size=65536, compression=CompressionType.ZSTD)
+        w.start(profile="", library="bench_replay")
         schema_ids = {
             sid: w.register_schema(s.name, s.encoding, s.data) for sid, s in summary.schemas.items()
         }
@@ -214,26 +85,43 @@ def build_long_log(k: int, out: Path, message_index: bool = False) -> Path:
             )
             for cid, c in summary.channels.items()
         }
+        cycle_schema = w.register_schema(CYCLE_SCHEMA, "ros2msg", layout.ros2msg.encode())
+        cycle = w.register_channel(
+            TOPIC_CYCLE, "cdr", cycle_schema, {"fields": ",".join(layout.fields)}
+        )
+        for name, meta in metadata:
+            if name == RECORDING_METADATA:
+                meta = {**meta, "time_base": TIME_BASE_EPOCH, "epoch_offset_ns": str(offset)}
+            w.add_metadata(name, meta)
         for i in range(k):
-            shift = i * (span + 1_000_000)
-            if i:  # a cycle in /meas/laser only: replay sees a gap and re-seeds the state
-                t = shift + first - 1_000_000
-                w.add_message(channel_ids[laser], log_time=t, data=laser_msg, publish_time=t)
+            shift = offset + i * (span + 1_000_000)
             for cid, t, data in messages:
                 w.add_message(
                     channel_ids[cid], log_time=t + shift, data=data, publish_time=t + shift
                 )
+                j = row_of.get(t) if cid == torque else None
+                if j is not None:
+                    row = (
+                        ref.y_f[j], ref.psi_f[j], ref.y_r[j], ref.psi_r[j],
+                        ref.y_ref_f[j], ref.y_ref_r[j], ref.tau_f[j], ref.tau_r[j],
+                        ref.torque_limit[j], ref.integrator_f[j], ref.derivative_f[j],
+                        ref.integrator_r[j], ref.derivative_r[j], t + shift - offset,
+                        ref.enabled[j], ref.valid_f[j], ref.valid_r[j],
+                    )  # fmt: skip
+                    w.add_message(cycle, t + shift, encode(t, row), t + shift)
         for name, media, data in attachments:
             w.add_attachment(
-                log_time=first, create_time=first, name=name, media_type=media, data=data
+                log_time=offset + first,
+                create_time=offset + first,
+                name=name,
+                media_type=media,
+                data=data,
             )
-        for name, meta in metadata:
-            w.add_metadata(name, meta)
         w.finish()
     return out
 
 
-def measure(path: Path, repeat: int, reader: str) -> None:
+def measure(path: Path, repeat: int) -> None:
     """Print the three figures for one log."""
     rerun: list[float] = []
     load: list[float] = []
@@ -249,15 +137,9 @@ def measure(path: Path, repeat: int, reader: str) -> None:
         rerun.append(t2 - t1)
         load.append(t1 - t0)
         total.append(t2 - t0)
-    scan = logread._FastScan(path, ())
-    scan.run()
     d = log.duration_s
     rr, ld, tt = statistics.median(rerun), statistics.median(load), statistics.median(total)
-    print(
-        f"log {path.name}: {log.cycles} cycles, {d:.3f} s, "
-        f"{path.stat().st_size / 1e3:.0f} kB; reader {reader}; chunks read through message "
-        f"indexes {scan.indexed_chunks}, walked {scan.walked_chunks}"
-    )
+    print(f"log {path.name}: {log.cycles} cycles, {d:.3f} s, {path.stat().st_size / 1e3:.0f} kB")
     print(
         f"  controller re-run: {rr * 1e3:.1f} ms = {d / rr:.0f}x real time "
         f"({rr / log.cycles * 1e6:.1f} us per cycle), median of {repeat}"
@@ -271,6 +153,17 @@ def measure(path: Path, repeat: int, reader: str) -> None:
     )
 
 
+def profile(path: Path) -> None:
+    """Print the ten largest cumulative entries of one load of ``path``."""
+    prof = cProfile.Profile()
+    prof.enable()
+    load_replay_log(path)
+    prof.disable()
+    out = io.StringIO()
+    pstats.Stats(prof, stream=out).sort_stats("cumulative").print_stats(10)
+    print(out.getvalue())
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeat", type=int, default=5)
@@ -278,30 +171,21 @@ def main() -> int:
     ap.add_argument(
         "--long",
         type=int,
-        default=0,
+        default=ONE_MINUTE_COPIES,
         metavar="K",
-        help="benchmark K copies of the reference log instead (without and with indexes)",
+        help=f"copies of the reference in the long log (default {ONE_MINUTE_COPIES})",
     )
-    ap.add_argument("--reader", choices=("fast", "mcap"), default="fast")
+    ap.add_argument("--profile", action="store_true", help="profile the long log's load")
     args = ap.parse_args()
-    tmp = Path(tempfile.gettempdir())
     if args.log is not None:
         paths = [args.log]
-    elif args.long:
-        paths = [
-            build_long_log(
-                args.long, tmp / f"rig-bench-replay-long-{args.long}{suffix}.mcap", index
-            )
-            for index, suffix in ((False, ""), (True, "-indexed"))
-        ]
     else:
-        paths = [REFERENCE, rerecord(REFERENCE, tmp / "rig-bench-replay-indexed.mcap")]
-    if args.reader != "fast":
-        replay_mod.logread.scan_log = functools.partial(  # type: ignore[assignment]
-            logread.scan_log, reader=args.reader
-        )
+        long_log = Path(tempfile.gettempdir()) / f"rig-bench-replay-long-{args.long}.mcap"
+        paths = [REFERENCE, build_long_log(args.long, long_log)]
     for path in paths:
-        measure(path, args.repeat, args.reader)
+        measure(path, args.repeat)
+    if args.profile:
+        profile(paths[-1])
     return 0
 
 

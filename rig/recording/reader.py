@@ -40,7 +40,11 @@ from mcap.records import Attachment, Channel, Chunk, Footer, Message, Metadata, 
 from mcap.stream_reader import StreamReader, breakup_chunk
 
 from roller_rig.rig.errors import LogFormatError
-from roller_rig.rig.recording.fixed_read import FixedLayoutMismatch, fixed_payloads
+from roller_rig.rig.recording.fixed_read import (
+    FixedLayoutMismatch,
+    channel_messages,
+    fixed_payloads,
+)
 from roller_rig.rig.recording.schema import (
     CAN_FRAME_SCHEMA,
     FAULT_SCHEMA,
@@ -404,22 +408,18 @@ def _scan_indexed(path: Path, cols: dict[str, dict[str, str]]) -> LogScan | None
             scan.metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
             scan.attachments = {a.name: a for a in reader.iter_attachments()}
             specials = _Specials()
-            special_topics = []
             for ch in summary.channels.values():
                 specials.on_channel(scan.channel_info(ch))
                 kind = specials.kind.get(ch.id)
-                if kind is not None and (
-                    kind != RECORDER_STATUS_TOPIC or SUMMARY_METADATA not in scan.metadata
+                if kind is None or (
+                    kind == RECORDER_STATUS_TOPIC and SUMMARY_METADATA in scan.metadata
                 ):
-                    special_topics.append(ch.topic)
-            if special_topics:
-                for _, ch, msg in reader.iter_messages(topics=special_topics, log_time_order=False):
-                    specials.on_message(
-                        specials.kind[ch.id],
-                        ch.topic,
-                        msg.log_time,
-                        _decode(msg.data, ch, path),
-                    )
+                    continue
+                msgs = channel_messages(fh, summary, ch.id)
+                if msgs is None:
+                    return None
+                for t, data in zip(msgs[0].tolist(), msgs[1], strict=True):
+                    specials.on_message(kind, ch.topic, t, _decode(data, ch, path))
         except (FixedLayoutMismatch, McapError):
             return None  # the walk reads it and says what is wrong
     stats = summary.statistics
@@ -707,10 +707,20 @@ def _column(values: list[Any]) -> npt.NDArray[Any]:
 
 
 def read_attachment(path: str | Path, name: str) -> bytes:
-    """The data of attachment ``name`` (``rig.dbc``, ``config.json``)."""
+    """The data of attachment ``name`` (``rig.dbc``, ``config.json``): through the
+    library's attachment index in a complete file, else by walking the file."""
     scan = _Scan(path)
-    for _ in scan.records():
-        pass
+    try:
+        with scan.path.open("rb") as fh:
+            reader = make_reader(fh)
+            indexed = reader.get_summary() is not None
+            if indexed:
+                scan.attachments = {a.name: a for a in reader.iter_attachments()}
+    except Exception:  # not complete (or not MCAP): the walk reads it or says why
+        indexed = False
+    if not indexed:
+        for _ in scan.records():
+            pass
     att = scan.attachments.get(name)
     if att is None:
         raise LogFormatError(

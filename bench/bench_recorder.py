@@ -1,9 +1,10 @@
-"""Benchmark of the MCAP recorder (rig/recorder.py).
+"""Benchmark of the MCAP recorder (rig/recording/).
 
-Measures, for a realistic 1 kHz mix (per 1 ms cycle 4 CAN frames and 5 small records:
-laser, references, controller internals, commands, loop timing):
+Measures, for a realistic 1 kHz mix (per 1 ms cycle 4 CAN frames, 5 small JSON records:
+laser, references, controller internals, commands, loop timing, and the fixed-layout
+/ctrl/cycle message replay reads):
 
-1. the writer thread's sustained rate [messages/s]: a burst of ``--cycles`` cycles is
+1. the writer process's sustained rate [messages/s]: a burst of ``--cycles`` cycles is
    pushed into a large queue and timed until the writer has written all of it;
 2. the file size per minute of recording [MB/min];
 3. the cost of push() and push_frame() in the caller [ns, median of batches];
@@ -26,6 +27,7 @@ import tempfile
 import time
 from pathlib import Path
 
+from roller_rig.rig.daemon.daemon import CYCLE_FIELDS, CYCLE_SCHEMA
 from roller_rig.rig.recording.recorder import Field, Recorder, RecorderConfig
 
 
@@ -62,10 +64,11 @@ class Mix:
             "rig.LoopTiming",
             ["lateness", "exec_time", Field("overruns", "integer")],
         )
+        self.cyc = rec.register_fixed_channel("/ctrl/cycle", CYCLE_SCHEMA, CYCLE_FIELDS)
         self.rng = random.Random(1)
 
     def cycle(self, k: int, t_ns: int) -> None:
-        """Push one 1 ms cycle: 2 frames in, 2 frames out, 5 records."""
+        """Push one 1 ms cycle: 2 frames in, 2 frames out, 6 records."""
         rec, g = self.rec, self.rng.gauss
         c = k & 0x0F
         laser = bytes([c, k & 0xFF, *self.rng.randbytes(6)])
@@ -90,13 +93,35 @@ class Mix:
         )
         tau = (g(0, 2.0), g(0, 2.0))
         rec.push(self.cmd, t_ns, tau)
+        rec.push(
+            self.cyc,
+            t_ns,
+            (
+                y_f,
+                psi_f,
+                y_r,
+                psi_r,
+                0.002,
+                0.002,
+                *tau,
+                10.0,
+                0.0,
+                0.0,
+                0.0,
+                0.0,
+                t_ns,
+                True,
+                True,
+                True,
+            ),
+        )
         cmd = bytes([c, *self.rng.randbytes(7)])
         rec.push_frame(self.tx, t_ns + 60_000, 0x200, False, False, False, 8, cmd)
         rec.push_frame(self.tx, t_ns + 61_000, 0x201, False, False, False, 8, cmd[::-1])
         rec.push(self.timing, t_ns, (abs(g(0, 2e-5)), 4e-5 + abs(g(0, 5e-6)), 0))
 
 
-MESSAGES_PER_CYCLE = 9
+MESSAGES_PER_CYCLE = 10
 
 
 def writer_rate(cycles: int, directory: Path, compression: str) -> tuple[float, float]:
@@ -194,7 +219,7 @@ def main() -> int:
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         d = Path(tmp)
-        say(f"mix: {MESSAGES_PER_CYCLE} messages per 1 ms cycle (4 CAN frames, 5 records)")
+        say(f"mix: {MESSAGES_PER_CYCLE} messages per 1 ms cycle (4 CAN frames, 6 records)")
         for compression in ("zstd", "lz4"):
             runs = [writer_rate(args.cycles, d, compression) for _ in range(args.repeat)]
             rate = statistics.median(r[0] for r in runs)

@@ -1,10 +1,10 @@
-"""Lateness of a 1 kHz RT loop with and without recording (issue 6: the p99 may grow by
-at most 20 us).
+"""Lateness of a 1 kHz RT loop with and without recording (the p99 may grow by at most
+20 us).
 
     .venv/bin/python bench/bench_recorder_lateness.py [--seconds 120] [--segment 2]
         [--guard 0.5] [--repeat 3] [--control] [--loop-cpu 1] [--recorder KEY=VALUE ...]
     .venv/bin/python bench/bench_recorder_lateness.py --method runs [--seconds 10]
-        [--repeat 2] [--modes off,thread,process,process-rt] [...]
+        [--repeat 2] [--modes off,process,process-rt] [...]
 
 The loop is rig.loop.Loop with SCHED_FIFO 80 on ``--loop-cpu``, mlockall, 1 us timer
 slack and a 100 us switch interval (what config/loop.toml and deploy/rig-daemon.service
@@ -32,8 +32,8 @@ one run's lateness p50/p99/max and overruns, the last lines each mode's median p
 its growth over ``off``. Modes:
 
 - off: no recorder;
-- thread: the writer thread, aligned to the loop (Recorder.align_to_loop);
-- process: the writer process (the default), aligned, kept off the loop's CPU;
+- process: the writer process, aligned to the loop (Recorder.align_to_loop), kept off
+  the loop's CPU;
 - process-rt: the same with the shipper thread SCHED_FIFO 70 on the loop's CPU, as the
   daemon runs it.
 
@@ -125,8 +125,7 @@ def run(
         rec: Recorder | None = None
         mix: Mix | None = None
         if mode != "off":
-            table = {**(recorder or {}), "writer": "thread" if mode == "thread" else "process"}
-            rec = Recorder(from_table(RecorderConfig, table, "--recorder"))
+            rec = Recorder(from_table(RecorderConfig, dict(recorder or {}), "--recorder"))
             mix = Mix(rec)
         loop = Loop(_Cycle(mix), lc, max_cycles=int(seconds * 1000))
         if rec is not None:
@@ -348,8 +347,7 @@ def interleaved(
     if segment < 2 or not (0 <= guard < segment):
         raise ValueError(f"need 0 <= guard < segment, got {guard_s} s and {segment_s} s")
     deadlines = round(seconds * 1000)
-    table = {**recorder, "writer": "process"}
-    rec = Recorder(from_table(RecorderConfig, table, "--recorder"))
+    rec = Recorder(from_table(RecorderConfig, dict(recorder), "--recorder"))
     cyc = _Segmented(Mix(rec), deadlines)
     loop = Loop(cyc, lc, max_cycles=deadlines)
     cyc.loop = loop
@@ -399,7 +397,7 @@ def main() -> int:
         "--guard", type=float, default=0.5, help="interleaved: left out per segment [s]"
     )
     ap.add_argument("--control", action="store_true", help="interleaved: never start the recorder")
-    ap.add_argument("--modes", default="off,thread,process,process-rt", help="runs: modes")
+    ap.add_argument("--modes", default="off,process,process-rt", help="runs: modes")
     ap.add_argument("--loop-cpu", type=int, default=1)
     ap.add_argument(
         "--recorder",
@@ -407,7 +405,7 @@ def main() -> int:
         default=[],
         metavar="KEY=VALUE",
         help="a [recorder] setting for the recorder modes (TOML value), e.g. "
-        "loop_gap_before_s=4.5e-4, fsync=true, zstd_level=3; repeatable",
+        'loop_gap_before_s=4.5e-4, fsync=true, compression="lz4"; repeatable',
     )
     ap.add_argument(
         "--fixed-gap",
@@ -434,7 +432,7 @@ def main() -> int:
     repeat = 2 if args.repeat is None else args.repeat
     modes = [m.strip() for m in args.modes.split(",") if m.strip()]
     for m in modes:
-        if m not in ("off", "thread", "process", "process-rt"):
+        if m not in ("off", "process", "process-rt"):
             ap.error(f"unknown mode {m!r}")
     p99: dict[str, list[float]] = {m: [] for m in modes}
     for _ in range(repeat):

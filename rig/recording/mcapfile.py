@@ -1,13 +1,23 @@
-"""One MCAP recording being written, with the mcap library's :class:`mcap.writer.Writer`
-through its public API (the writer process's work, :mod:`rig.recording.writer_proc`).
+"""One MCAP recording being written, with foxglove-sdk's MCAP writer (``foxglove.open_mcap``,
+compiled) through its public API (the writer process's work,
+:mod:`rig.recording.writer_proc`).
+
+Why this writer: in the writer process it writes the daemon's mix about 3 times as fast
+as the mcap library's pure-Python ``mcap.writer.Writer`` (52 000 against 18 000
+messages/s, encoding included, on the loaded 2-CPU development machine), and it could
+later also feed a live Foxglove view. Its write errors are not raised by
+``Channel.log`` (the SDK prints them); the file object it writes to
+(:class:`_ErrorKeepingFile`) keeps the first OS error, which is raised after the
+message and on every chunk close, so a full disk fails the recording with the OS's text.
 
 Chunks
     The recorder closes chunks itself, with the writer's public ``flush()``: when the
     open chunk's uncompressed size reaches ``chunk_size`` or when ``flush_interval_s``
     has passed. Every closed chunk goes to the operating system at once (``fsync``
     optionally), so a kill of the process loses only the chunk in progress. Chunks are
-    compressed as the library does (zstd at its default level, lz4 or none); message
-    indexes follow every chunk (the library's default ``IndexType.ALL``).
+    compressed at the writer's default level (zstd or lz4, or none), on the writer
+    process's one thread (``compression_threads = 0``); message indexes follow every
+    chunk.
 
 Time base
     Producers stamp messages on the ``time.monotonic_ns`` clock. The file's log time
@@ -32,7 +42,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any, Final
 
-from mcap.writer import CompressionType, Writer
+import foxglove
+from foxglove.mcap import MCAPCompression, MCAPWriteOptions
 
 from roller_rig.rig.recording.schema import (
     CONFIG_ATTACHMENT,
@@ -55,11 +66,51 @@ from roller_rig.rig.recording.schema import (
 )
 from roller_rig.rig.recording.settings import RecorderConfig
 
-COMPRESSION: Final = {
-    "zstd": CompressionType.ZSTD,
-    "lz4": CompressionType.LZ4,
-    "none": CompressionType.NONE,
+COMPRESSION: Final[Mapping[str, MCAPCompression | None]] = {
+    "zstd": MCAPCompression.Zstd,
+    "lz4": MCAPCompression.Lz4,
+    "none": None,
 }
+
+
+class _ErrorKeepingFile:
+    """The file object the writer writes to: the recording's stream, keeping the first
+    OSError of a write, seek or flush in ``error`` (the SDK does not raise it to the
+    caller of ``Channel.log``)."""
+
+    def __init__(self, stream: IO[bytes]) -> None:
+        self.stream = stream
+        self.error: OSError | None = None
+
+    def _keep(self, exc: OSError) -> OSError:
+        self.error = self.error or exc
+        return exc
+
+    def write(self, data: bytes | bytearray) -> int:
+        try:
+            return self.stream.write(data)
+        except OSError as exc:
+            raise self._keep(exc) from None
+
+    def seek(self, offset: int, whence: int = 0) -> int:
+        try:
+            return self.stream.seek(offset, whence)
+        except OSError as exc:
+            raise self._keep(exc) from None
+
+    def tell(self) -> int:
+        return self.stream.tell()
+
+    def flush(self) -> None:
+        try:
+            self.stream.flush()
+        except OSError as exc:
+            raise self._keep(exc) from None
+
+    def check(self) -> None:
+        """Raise the kept error, if any."""
+        if self.error is not None:
+            raise self.error
 
 
 @dataclass(frozen=True)
@@ -116,16 +167,14 @@ class McapFile:
         self.context = context
         self.c = counters
         self.gap = gap
-        self.writer = Writer(
-            stream,
-            chunk_size=2**62,  # chunks are closed by _close_chunk, never by the library
-            compression=COMPRESSION[config.compression],
-        )
-        self.mcap_ids: list[int] = [0]
+        self.sink = _ErrorKeepingFile(stream)
+        self.fox = foxglove.Context()
+        self.writer: Any = None
+        self.channels: list[Any] = [None]
         self.encoders: list[Callable[[int, tuple[Any, ...]], bytes] | None] = [None]
         for spec in self.specs:
             self.encoders.append(_encoder_for(spec))
-        self.status_id = 0
+        self.status: Any = None
         self.chunk_bytes = 0
         self.chunk_messages = 0
         self.last_t_ns: int | None = None
@@ -135,48 +184,54 @@ class McapFile:
 
     def open(self) -> None:
         """Start the file; called on the thread that then writes and closes it."""
-        ctx, w = self.context, self.writer
-        w.start(profile="", library="rig.recorder")
-        schema_ids: dict[tuple[str, str, str], int] = {}
+        ctx = self.context
+        self.writer = w = foxglove.open_mcap(
+            self.sink,
+            context=self.fox,
+            writer_options=MCAPWriteOptions(
+                compression=COMPRESSION[self.config.compression],
+                profile="",
+                chunk_size=None,  # chunks are closed by _close_chunk
+                compression_threads=0,
+            ),
+        )
         for spec in self.specs:
             if spec.layout is not None:
                 encoding, data, message_encoding = "ros2msg", spec.layout.ros2msg, "cdr"
             else:
                 encoding, data = "jsonschema", json.dumps(spec.schema, sort_keys=False)
                 message_encoding = "json"
-            key = (spec.schema_name, encoding, data)
-            if key not in schema_ids:
-                schema_ids[key] = w.register_schema(
-                    name=spec.schema_name, encoding=encoding, data=data.encode()
-                )
             meta = dict(spec.metadata)
             meta["fields"] = ",".join(spec.fields)
-            self.mcap_ids.append(
-                w.register_channel(
-                    topic=spec.topic,
+            self.channels.append(
+                foxglove.Channel(
+                    spec.topic,
+                    schema=foxglove.Schema(
+                        name=spec.schema_name, encoding=encoding, data=data.encode()
+                    ),
                     message_encoding=message_encoding,
-                    schema_id=schema_ids[key],
+                    context=self.fox,
                     metadata=meta,
                 )
             )
         status_schema = record_schema(
             RECORDER_STATUS_SCHEMA, RECORDER_STATUS_FIELDS, "The recorder's own counters"
         )
-        sid = w.register_schema(
-            name=RECORDER_STATUS_SCHEMA,
-            encoding="jsonschema",
-            data=json.dumps(status_schema).encode(),
-        )
-        self.status_id = w.register_channel(
-            topic=RECORDER_STATUS_TOPIC,
+        self.status = foxglove.Channel(
+            RECORDER_STATUS_TOPIC,
+            schema=foxglove.Schema(
+                name=RECORDER_STATUS_SCHEMA,
+                encoding="jsonschema",
+                data=json.dumps(status_schema).encode(),
+            ),
             message_encoding="json",
-            schema_id=sid,
+            context=self.fox,
             metadata={"fields": ",".join(f.name for f in RECORDER_STATUS_FIELDS)},
         )
         now_mono = time.monotonic_ns()
         now_wall = time.time_ns()
         self.epoch_offset_ns = now_wall - now_mono
-        w.add_metadata(
+        w.write_metadata(
             RECORDING_METADATA,
             {
                 "time_base": TIME_BASE_EPOCH,
@@ -192,8 +247,8 @@ class McapFile:
         if ctx.resolved_config is not None:
             flat: dict[str, str] = {}
             flatten("", ctx.resolved_config, flat)
-            w.add_metadata(CONFIG_METADATA, flat)
-            w.add_attachment(
+            w.write_metadata(CONFIG_METADATA, flat)
+            w.attach(
                 create_time=now_wall,
                 log_time=now_wall,
                 name=CONFIG_ATTACHMENT,
@@ -201,14 +256,15 @@ class McapFile:
                 data=json.dumps(ctx.resolved_config, indent=2, default=str).encode(),
             )
         if ctx.dbc_text is not None:
-            w.add_attachment(
+            w.attach(
                 create_time=now_wall,
                 log_time=now_wall,
                 name=DBC_ATTACHMENT,
                 media_type="text/plain",
                 data=ctx.dbc_text.encode(),
             )
-        self.stream.flush()
+        w.flush()
+        self.sink.check()
         self.c.bytes = self.stream.tell()
 
     def write(self, cid: int, t_ns: int, values: tuple[Any, ...]) -> None:
@@ -218,7 +274,7 @@ class McapFile:
         Write errors raise."""
         c = self.c
         try:
-            if not (0 < cid < len(self.mcap_ids)):
+            if not (0 < cid < len(self.channels)):
                 raise ValueError(f"unknown channel id {cid!r}")
             if type(t_ns) is not int:
                 raise ValueError(f"time stamp {t_ns!r} is not an integer [ns]")
@@ -232,7 +288,8 @@ class McapFile:
             c.invalid += 1
             c.last_invalid = f"channel {cid!r}: {type(exc).__name__}: {exc}"
             return
-        self.writer.add_message(self.mcap_ids[cid], t_ns, data, t_ns)
+        self.channels[cid].log(data, log_time=t_ns)
+        self.sink.check()
         c.written += 1
         self.chunk_messages += 1
         self.last_t_ns = t_ns
@@ -266,7 +323,8 @@ class McapFile:
 
     def _close_chunk(self) -> None:
         """Close the open chunk and hand it to the OS (and to disk when fsync is on)."""
-        self.writer.flush()  # type: ignore[no-untyped-call]
+        self.writer.flush()
+        self.sink.check()
         if self.config.fsync:
             os.fsync(self.stream.fileno())
         c = self.c
@@ -289,14 +347,15 @@ class McapFile:
                 "queue_depth": queue_depth,
             }
         ).encode()
-        self.writer.add_message(self.status_id, self.last_t_ns, data, self.last_t_ns)
+        self.status.log(data, log_time=self.last_t_ns)
+        self.sink.check()
         self.chunk_bytes += MESSAGE_RECORD_OVERHEAD + len(data)
 
     def close(self, dropped: int) -> None:
         """Write the last status, the summary and the footer; close the file."""
         c = self.c
         self._write_status(dropped, 0)
-        self.writer.add_metadata(
+        self.writer.write_metadata(
             SUMMARY_METADATA,
             {
                 "written": str(c.written),
@@ -308,7 +367,8 @@ class McapFile:
         )
         if self.chunk_bytes:
             c.chunks += 1
-        self.writer.finish()  # type: ignore[no-untyped-call]
+        self.writer.close()
+        self.sink.check()
         c.durable = c.written
         self.stream.flush()
         if self.config.fsync:
@@ -316,8 +376,16 @@ class McapFile:
         c.bytes = self.stream.tell()
         self.stream.close()
 
+    def cause(self, exc: BaseException) -> BaseException:
+        """The OS error behind a failure of the writer (the SDK raises its own error
+        for it), else ``exc`` itself."""
+        return self.sink.error or exc
+
     def abandon(self) -> None:
         """Close the file after a failure, ignoring further errors."""
+        if self.writer is not None:
+            with contextlib.suppress(Exception):  # the SDK's error on a broken stream
+                self.writer.close()
         try:
             self.stream.close()
         except Exception:  # the stream is already broken; nothing more to report

@@ -159,7 +159,8 @@ def serve(link: Connection, setup: tuple[Any, ...]) -> int:
                 reported = now
                 _report(link, "recording", "", counters)
         file.close(dropped)
-    except Exception as exc:  # any failure stops the recording and is reported
+    except Exception as failure:  # any failure stops the recording and is reported
+        exc = file.cause(failure)
         file.abandon()
         error = f"write error on {context.path}: {type(exc).__name__}: {exc}"
         _report(link, "failed", error, counters)

@@ -17,7 +17,7 @@ Three figures per log, each the median over ``--repeat`` runs:
 Without ``--log`` two logs are measured: the committed reference (an older recording:
 monotonic log times, no /ctrl/cycle, 2.15 s) and a long log in the recorder's current
 format built from K copies of it (``--long``, default 28: about one minute), written
-with the mcap library as the recorder writes (64 KiB zstd chunks, message indexes,
+with foxglove-sdk's MCAP writer as the recorder writes (64 KiB zstd chunks, message indexes,
 Unix epoch log times, metadata ``rig.recording`` with the epoch offset) under /tmp:
 every message of the reference plus one /ctrl/cycle message per cycle with the same
 values; a 2 ms step between copies makes replay re-seed the controller state from the
@@ -55,8 +55,9 @@ ONE_MINUTE_COPIES = 28
 def build_long_log(k: int, out: Path) -> Path:
     """K copies of the reference log in the recorder's current format (see the module
     docstring); returns ``out``."""
+    import foxglove
+    from foxglove.mcap import MCAPCompression, MCAPWriteOptions
     from mcap.reader import make_reader
-    from mcap.writer import CompressionType, Writer
 
     ref = load_replay_log(REFERENCE)  # the controller's values per cycle
     row_of = {int(t): i for i, t in enumerate(ref.t_ns)}
@@ -73,51 +74,60 @@ def build_long_log(k: int, out: Path) -> Path:
     torque = next(c.id for c in summary.channels.values() if c.topic == TOPIC_TORQUE)
     layout = fixed_layout(CYCLE_SCHEMA, CYCLE_FIELDS)
     encode = fixed_encoder(layout)
-    with out.open("wb") as fh:
-        w = Writer(fh, chunk_size=65536, compression=CompressionType.ZSTD)
-        w.start(profile="", library="bench_replay")
-        schema_ids = {
-            sid: w.register_schema(s.name, s.encoding, s.data) for sid, s in summary.schemas.items()
-        }
-        channel_ids = {
-            cid: w.register_channel(
-                c.topic, c.message_encoding, schema_ids.get(c.schema_id, 0), c.metadata
-            )
-            for cid, c in summary.channels.items()
-        }
-        cycle_schema = w.register_schema(CYCLE_SCHEMA, "ros2msg", layout.ros2msg.encode())
-        cycle = w.register_channel(
-            TOPIC_CYCLE, "cdr", cycle_schema, {"fields": ",".join(layout.fields)}
+    ctx = foxglove.Context()
+    w = foxglove.open_mcap(
+        out,
+        allow_overwrite=True,
+        context=ctx,
+        writer_options=MCAPWriteOptions(
+            compression=MCAPCompression.Zstd, chunk_size=65536, compression_threads=0
+        ),
+    )
+    channels = {}
+    for cid, c in summary.channels.items():
+        s = summary.schemas.get(c.schema_id)
+        schema = foxglove.Schema(name=s.name, encoding=s.encoding, data=s.data) if s else None
+        channels[cid] = foxglove.Channel(
+            c.topic,
+            schema=schema,
+            message_encoding=c.message_encoding,
+            context=ctx,
+            metadata=dict(c.metadata),
         )
-        for name, meta in metadata:
-            if name == RECORDING_METADATA:
-                meta = {**meta, "time_base": TIME_BASE_EPOCH, "epoch_offset_ns": str(offset)}
-            w.add_metadata(name, meta)
-        for i in range(k):
-            shift = offset + i * (span + 1_000_000)
-            for cid, t, data in messages:
-                w.add_message(
-                    channel_ids[cid], log_time=t + shift, data=data, publish_time=t + shift
-                )
-                j = row_of.get(t) if cid == torque else None
-                if j is not None:
-                    row = (
-                        ref.y_f[j], ref.psi_f[j], ref.y_r[j], ref.psi_r[j],
-                        ref.y_ref_f[j], ref.y_ref_r[j], ref.tau_f[j], ref.tau_r[j],
-                        ref.torque_limit[j], ref.integrator_f[j], ref.derivative_f[j],
-                        ref.integrator_r[j], ref.derivative_r[j], t + shift - offset,
-                        ref.enabled[j], ref.valid_f[j], ref.valid_r[j],
-                    )  # fmt: skip
-                    w.add_message(cycle, t + shift, encode(t, row), t + shift)
-        for name, media, data in attachments:
-            w.add_attachment(
-                log_time=offset + first,
-                create_time=offset + first,
-                name=name,
-                media_type=media,
-                data=data,
-            )
-        w.finish()
+    cycle = foxglove.Channel(
+        TOPIC_CYCLE,
+        schema=foxglove.Schema(name=CYCLE_SCHEMA, encoding="ros2msg", data=layout.ros2msg.encode()),
+        message_encoding="cdr",
+        context=ctx,
+        metadata={"fields": ",".join(layout.fields)},
+    )
+    for name, meta in metadata:
+        if name == RECORDING_METADATA:
+            meta = {**meta, "time_base": TIME_BASE_EPOCH, "epoch_offset_ns": str(offset)}
+        w.write_metadata(name, meta)
+    for name, media, data in attachments:
+        w.attach(
+            log_time=offset + first,
+            create_time=offset + first,
+            name=name,
+            media_type=media,
+            data=data,
+        )
+    for i in range(k):
+        shift = offset + i * (span + 1_000_000)
+        for cid, t, data in messages:
+            channels[cid].log(data, log_time=t + shift)
+            j = row_of.get(t) if cid == torque else None
+            if j is not None:
+                row = (
+                    ref.y_f[j], ref.psi_f[j], ref.y_r[j], ref.psi_r[j],
+                    ref.y_ref_f[j], ref.y_ref_r[j], ref.tau_f[j], ref.tau_r[j],
+                    ref.torque_limit[j], ref.integrator_f[j], ref.derivative_f[j],
+                    ref.integrator_r[j], ref.derivative_r[j], t + shift - offset,
+                    ref.enabled[j], ref.valid_f[j], ref.valid_r[j],
+                )  # fmt: skip
+                cycle.log(encode(t, row), log_time=t + shift)
+    w.close()
     return out
 
 

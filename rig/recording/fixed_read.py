@@ -136,17 +136,19 @@ def fixed_payloads(
     chunks = _chunks(stream, summary, channel_id)
     if chunks is None:
         return None
-    times: list[npt.NDArray[np.int64]] = []
-    payloads: list[npt.NDArray[np.uint8]] = []
-    span = np.arange(size, dtype=np.int64)
-    for data, entries in chunks:
-        offsets = entries["o"].astype(np.int64)
-        if np.any(_lengths(data, offsets) != size):
-            raise FixedLayoutMismatch(
-                f"a message of channel {channel_id} is not a {size}-byte fixed-layout message"
-            )
-        payloads.append(data[(offsets + _MESSAGE_HEAD)[:, None] + span].ravel())
-        times.append(entries["t"].astype(np.int64))
-    if not times:
+    if not chunks:
         return np.zeros(0, dtype=np.int64), b""
-    return np.concatenate(times), np.concatenate(payloads).tobytes()
+    # all chunks side by side: one check and one gather for the whole file
+    base = np.cumsum([0] + [d.size for d, _ in chunks[:-1]], dtype=np.int64)
+    data = np.concatenate([d for d, _ in chunks])
+    offsets = np.concatenate(
+        [e["o"].astype(np.int64) + b for (_, e), b in zip(chunks, base.tolist(), strict=True)]
+    )
+    if np.any(_lengths(data, offsets) != size):
+        raise FixedLayoutMismatch(
+            f"a message of channel {channel_id} is not a {size}-byte fixed-layout message"
+        )
+    span = np.arange(size, dtype=np.int64)
+    payloads = data[(offsets + _MESSAGE_HEAD)[:, None] + span]
+    times = np.concatenate([e["t"] for _, e in chunks]).astype(np.int64)
+    return times, payloads.tobytes()

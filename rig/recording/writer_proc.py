@@ -160,9 +160,9 @@ def serve(link: Connection, setup: tuple[Any, ...]) -> int:
                 _report(link, "recording", "", counters)
         file.close(dropped)
     except Exception as failure:  # any failure stops the recording and is reported
-        exc = file.cause(failure)
+        cause = file.cause(failure)
         file.abandon()
-        error = f"write error on {context.path}: {type(exc).__name__}: {exc}"
+        error = f"write error on {context.path}: {type(cause).__name__}: {cause}"
         _report(link, "failed", error, counters)
         _linger(link)
         return 1

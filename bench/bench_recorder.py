@@ -27,7 +27,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from roller_rig.rig.daemon.daemon import CYCLE_FIELDS, CYCLE_SCHEMA
+from roller_rig.rig.daemon.channels import Cycle
 from roller_rig.rig.recording.recorder import Field, Recorder, RecorderConfig
 
 
@@ -64,7 +64,7 @@ class Mix:
             "rig.LoopTiming",
             ["lateness", "exec_time", Field("overruns", "integer")],
         )
-        self.cyc = rec.register_fixed_channel("/ctrl/cycle", CYCLE_SCHEMA, CYCLE_FIELDS)
+        self.cyc = Cycle.register(rec)
         self.rng = random.Random(1)
 
     def cycle(self, k: int, t_ns: int) -> None:

@@ -38,14 +38,14 @@ import tempfile
 import time
 from pathlib import Path
 
-from roller_rig.rig.daemon.daemon import CYCLE_FIELDS, CYCLE_SCHEMA, TOPIC_CYCLE
+from roller_rig.rig.daemon.channels import Cycle, Torque
 from roller_rig.rig.recording.schema import (
     RECORDING_METADATA,
     TIME_BASE_EPOCH,
     fixed_encoder,
     fixed_layout,
 )
-from roller_rig.rig.tools.replay import TOPIC_TORQUE, load_replay_log, replay
+from roller_rig.rig.tools.replay import load_replay_log, replay
 
 REFERENCE = Path(__file__).parents[1] / "tests" / "data" / "replay" / "reference.mcap"
 ONE_MINUTE_COPIES = 28
@@ -71,8 +71,8 @@ def build_long_log(k: int, out: Path) -> Path:
     first = min(t for _, t, _ in messages)
     span = max(t for _, t, _ in messages) - first + 1_000_000
     offset = time.time_ns() - first  # the copies' log times: Unix epoch from now
-    torque = next(c.id for c in summary.channels.values() if c.topic == TOPIC_TORQUE)
-    layout = fixed_layout(CYCLE_SCHEMA, CYCLE_FIELDS)
+    torque = next(c.id for c in summary.channels.values() if c.topic == Torque.topic)
+    layout = fixed_layout(Cycle.schema, Cycle.fields)
     encode = fixed_encoder(layout)
     ctx = foxglove.Context()
     w = foxglove.open_mcap(
@@ -95,8 +95,8 @@ def build_long_log(k: int, out: Path) -> Path:
             metadata=dict(c.metadata),
         )
     cycle = foxglove.Channel(
-        TOPIC_CYCLE,
-        schema=foxglove.Schema(name=CYCLE_SCHEMA, encoding="ros2msg", data=layout.ros2msg.encode()),
+        Cycle.topic,
+        schema=foxglove.Schema(name=Cycle.schema, encoding="ros2msg", data=layout.ros2msg.encode()),
         message_encoding="cdr",
         context=ctx,
         metadata={"fields": ",".join(layout.fields)},

@@ -87,6 +87,7 @@ __all__ = [
     "CONFIG_METADATA",
     "DBC_ATTACHMENT",
     "FAULT_SCHEMA",
+    "FRAME_FIELDS",
     "RECORDER_STATUS_SCHEMA",
     "RECORDER_STATUS_TOPIC",
     "RECORDING_METADATA",
@@ -314,7 +315,10 @@ class Recorder:
             layout = fixed_layout(schema_name, fields)
         except ValueError as exc:
             raise InitializationError(f"channel {topic!r}: {exc}") from exc
-        return self._add_spec(topic, schema_name, {}, names, "fixed", metadata or {}, layout)
+        # the same fields as a JSON Schema, for the reader's and the catalogue's view of
+        # the channel (the file holds the ros2msg schema)
+        schema = record_schema(schema_name, fields, "")
+        return self._add_spec(topic, schema_name, schema, names, "fixed", metadata or {}, layout)
 
     def register_frame_channel(
         self, topic: str, *, bus: str = "can0", direction: Literal["rx", "tx"] = "rx"

@@ -76,8 +76,9 @@ class Field:
 
 @dataclass(frozen=True)
 class ChannelSpec:
-    """A registered channel: topic, schema name, JSON Schema (record and frame
-    channels) and ordered field names; ``layout`` for a fixed-layout (CDR) channel."""
+    """A registered channel: topic, schema name, JSON Schema and ordered field names;
+    ``layout`` for a fixed-layout (CDR) channel, whose file schema is ``layout.ros2msg``
+    (its JSON Schema describes the same fields)."""
 
     id: int
     topic: str

@@ -678,7 +678,8 @@ def test_plant_records_every_channel(tmp_path: Path) -> None:
     assert set(counts) == PLANT_TOPICS
     for topic in ("/plant/state", "/plant/torque", "/plant/laser", "/plant/timing"):
         assert counts[topic] == 300, topic  # one per cycle
-    assert [(m.data["code"], m.log_time_ns) for m in info.faults] == [
+    off = logread.epoch_offset_ns(info.metadata)  # log time: pushed stamp + epoch offset
+    assert [(m.data["code"], m.log_time_ns - off) for m in info.faults] == [
         ("drop", 100_000_000),
         ("drop_ended", 120_000_000),
         ("error_burst", 150_000_000),
@@ -697,7 +698,7 @@ def test_plant_records_every_channel(tmp_path: Path) -> None:
     assert f'recorder.directory="{tmp_path}"' in doc["setup"]["overrides"]
     # the injected error frames are among the frames sent
     errors = [f for f in logread.iter_frames(path, "/can/tx") if f.is_error]
-    assert len(errors) == 2 and all(f.t_ns == 150_000_000 for f in errors)
+    assert len(errors) == 2 and all(f.t_ns - off == 150_000_000 for f in errors)
 
 
 def test_logged_state_follows_the_model_under_a_torque_step(tmp_path: Path) -> None:
@@ -705,7 +706,8 @@ def test_logged_state_follows_the_model_under_a_torque_step(tmp_path: Path) -> N
     path = _run_recorded(r, 50, 400, TorqueCommand(0.3, -0.2))
     tq = logread.load_topic(path, "/plant/torque")
     st = logread.load_topic(path, "/plant/state")
-    assert (tq["t_ns"] == np.arange(450) * 1_000_000).all()
+    off = logread.epoch_offset_ns(logread.read_info(path).metadata)
+    assert (tq["t_ns"] - off == np.arange(450) * 1_000_000).all()
     assert (st["t_ns"] == tq["t_ns"]).all()
     # the converters: nothing before the first valid torque frame (the first frame at
     # cycle 50 only synchronises the E2E counter), then what each motor got
@@ -852,7 +854,8 @@ def test_real_loop_recording_has_loop_times_and_the_lost_periods(tmp_path: Path)
     t0 = sim.loop.t0_ns
     path = Path(sim.recorder.status().path)
     tm = logread.load_topic(path, "/plant/timing")
-    assert t0 > before and tm["t_ns"][0] == t0
+    off = logread.epoch_offset_ns(logread.read_info(path).metadata)
+    assert t0 > before and tm["t_ns"][0] - off == t0
     steps = np.diff(tm["t_ns"]) // 10_000_000
     assert (np.diff(tm["t_ns"]) % 10_000_000 == 0).all()
     assert int((steps - 1).sum()) == res.skipped == int(tm["skipped"].sum())

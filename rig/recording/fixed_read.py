@@ -5,7 +5,7 @@ the payloads of every message of one channel, in file order, exactly as the mcap
 library's ``make_reader(f).iter_messages(topics=[topic], log_time_order=False)``
 yields them (tests/test_logread.py holds them to that). They need a complete file
 (the library's summary, with its chunk indexes) and message indexes after the chunks
-(the library writer's default); they return None when the file does not have them,
+(what the recorder's writer writes); they return None when the file does not have them,
 and the caller reads the file with the library reader instead.
 
 Why it exists: the library reader parses every record of every chunk in Python
@@ -15,7 +15,8 @@ This reads the chunks with the library's :class:`mcap.records.Chunk` and
 CRC), reads each chunk's MessageIndex record of the channel (channel id u16, byte
 length u32, then (log time u64, offset u64) entries) in one ``np.frombuffer``, and
 takes the channel's messages out of the decompressed chunk at those offsets: for a
-fixed-layout channel in one numpy gather, else one slice per message (for the sparse
+fixed-layout channel as one bytes slice per message, checked and stripped of their
+record headers in one numpy array; else one slice per message (for the sparse
 channels, transitions and faults). Chunks without a message of the channel are not
 read at all.
 """
@@ -61,17 +62,18 @@ def _index_entries(stream: IO[bytes], at: int, channel_id: int) -> npt.NDArray[A
     return entries
 
 
-def _chunk_bytes(stream: IO[bytes], chunk_start: int) -> npt.NDArray[np.uint8]:
+def _chunk_bytes(stream: IO[bytes], chunk_start: int) -> bytes:
     """The decompressed, CRC-checked records of the chunk at ``chunk_start``."""
     stream.seek(chunk_start + _RECORD_HEAD)
     chunk = Chunk.read(ReadDataStream(stream))
     data_stream, n = get_chunk_data_stream(chunk, validate_crc=True)
-    return np.frombuffer(data_stream.read(n), dtype=np.uint8)
+    data: bytes = data_stream.read(n)
+    return data
 
 
 def _chunks(
     stream: IO[bytes], summary: Any, channel_id: int
-) -> list[tuple[npt.NDArray[np.uint8], npt.NDArray[Any]]] | None:
+) -> list[tuple[bytes, npt.NDArray[Any]]] | None:
     """(chunk records, index entries) of every chunk that holds the channel."""
     if summary is None or not summary.chunk_indexes:
         return None
@@ -88,20 +90,15 @@ def _chunks(
     return out
 
 
-def _lengths(data: npt.NDArray[np.uint8], offsets: npt.NDArray[np.int64]) -> npt.NDArray[Any]:
-    """The payload lengths of the Message records at ``offsets``; raises McapError
-    when one is not a Message record or runs past its chunk."""
-    if offsets.size and offsets.max() + _MESSAGE_HEAD > data.size:
-        raise McapError("a message index points past its chunk")
-    heads = data[offsets[:, None] + np.arange(_RECORD_HEAD)]
-    lengths: npt.NDArray[Any] = heads[:, 1:].copy().view("<u8")[:, 0].astype(np.int64) - (
-        _MESSAGE_HEAD - _RECORD_HEAD
-    )
-    if np.any(heads[:, 0] != _OPCODE_MESSAGE) or np.any(lengths < 0):
+def _message_at(data: bytes, at: int) -> bytes:
+    """The payload of the Message record at byte ``at`` of a chunk's records."""
+    if data[at : at + 1] != bytes((_OPCODE_MESSAGE,)):
         raise McapError("a message index points at something else than a message")
-    if np.any(offsets + _MESSAGE_HEAD + lengths > data.size):
+    length = int.from_bytes(data[at + 1 : at + _RECORD_HEAD], "little")
+    end = at + _RECORD_HEAD + length
+    if length < _MESSAGE_HEAD - _RECORD_HEAD or end > len(data):
         raise McapError("a message runs past its chunk")
-    return lengths
+    return data[at + _MESSAGE_HEAD : end]
 
 
 def channel_messages(
@@ -111,16 +108,9 @@ def channel_messages(
     chunks = _chunks(stream, summary, channel_id)
     if chunks is None:
         return None
-    times: list[npt.NDArray[np.int64]] = []
-    payloads: list[bytes] = []
-    for data, entries in chunks:
-        offsets = entries["o"].astype(np.int64)
-        lengths = _lengths(data, offsets)
-        raw = data.tobytes()
-        starts = (offsets + _MESSAGE_HEAD).tolist()
-        payloads += [raw[a : a + n] for a, n in zip(starts, lengths.tolist(), strict=True)]
-        times.append(entries["t"].astype(np.int64))
-    t = np.concatenate(times) if times else np.zeros(0, dtype=np.int64)
+    payloads = [_message_at(data, o) for data, e in chunks for o in e["o"].tolist()]
+    times = [e["t"] for _, e in chunks]
+    t = np.concatenate(times).astype(np.int64) if times else np.zeros(0, dtype=np.int64)
     return t, payloads
 
 
@@ -130,25 +120,23 @@ def fixed_payloads(
     """(log times [ns], the joined payloads) of channel ``channel_id`` of the file
     ``stream``, whose library summary is ``summary`` (``make_reader(stream).
     get_summary()``); None without chunk or message indexes. Raises
-    :class:`FixedLayoutMismatch` when a message is not ``size`` bytes long, McapError
-    for an index that does not fit its chunk, and the library's errors for a damaged
-    chunk (CRC, decompression)."""
+    :class:`FixedLayoutMismatch` when a message is not ``size`` bytes long, and the
+    library's errors for a damaged chunk (CRC, decompression). The records are cut
+    out of their chunks as bytes, then checked and stripped in one numpy array."""
     chunks = _chunks(stream, summary, channel_id)
     if chunks is None:
         return None
-    if not chunks:
-        return np.zeros(0, dtype=np.int64), b""
-    # all chunks side by side: one check and one gather for the whole file
-    base = np.cumsum([0] + [d.size for d, _ in chunks[:-1]], dtype=np.int64)
-    data = np.concatenate([d for d, _ in chunks])
-    offsets = np.concatenate(
-        [e["o"].astype(np.int64) + b for (_, e), b in zip(chunks, base.tolist(), strict=True)]
-    )
-    if np.any(_lengths(data, offsets) != size):
+    record = _MESSAGE_HEAD + size
+    parts = [data[o : o + record] for data, e in chunks for o in e["o"].tolist()]
+    joined = b"".join(parts)
+    if len(joined) != record * len(parts):
+        raise FixedLayoutMismatch(f"a message of channel {channel_id} runs past its chunk")
+    recs = np.frombuffer(joined, dtype=np.uint8).reshape(-1, record)
+    lengths = recs[:, 1:_RECORD_HEAD].copy().view("<u8")[:, 0]
+    if np.any(recs[:, 0] != _OPCODE_MESSAGE) or np.any(lengths != record - _RECORD_HEAD):
         raise FixedLayoutMismatch(
             f"a message of channel {channel_id} is not a {size}-byte fixed-layout message"
         )
-    span = np.arange(size, dtype=np.int64)
-    payloads = data[(offsets + _MESSAGE_HEAD)[:, None] + span]
-    times = np.concatenate([e["t"] for _, e in chunks]).astype(np.int64)
-    return times, payloads.tobytes()
+    times = [e["t"] for _, e in chunks]
+    t = np.concatenate(times).astype(np.int64) if times else np.zeros(0, dtype=np.int64)
+    return t, recs[:, _MESSAGE_HEAD:].tobytes()

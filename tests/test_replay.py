@@ -211,3 +211,31 @@ def test_frames_of_the_reference_log_round_trip() -> None:
     assert all(a.t_ns <= b.t_ns for a, b in itertools.pairwise(both))
     assert {f.direction for f in both} == {"rx", "tx"}
     assert len(both) == sum(1 for _ in logread.iter_frames(REFERENCE))
+
+
+def test_the_fixed_layout_channel_replays_as_the_old_channels(
+    tmp_path: Path, log: ReplayLog
+) -> None:
+    """A recording in the current format (/ctrl/cycle, Unix epoch log times, written by
+    foxglove-sdk as the recorder writes, three copies of the reference one after the
+    other) loads from that one channel through its indexes with the values of the old
+    channels, re-seeds the state after each copy and replays exactly."""
+    from benchmod import load_bench
+
+    bench = load_bench("bench_replay")
+    path = bench.build_long_log(3, tmp_path / "three.mcap")
+    new = load_replay_log(path)
+    assert new.cycles == 3 * log.cycles
+    info = logread.read_info(path)
+    assert logread.epoch_offset_ns(info.metadata) > 0
+    assert abs(new.t_ns[0] * 1e-9 - time.time()) < 600.0  # Unix epoch, not monotonic
+    for f in dataclasses.fields(ReplayLog):
+        a, b = getattr(new, f.name), getattr(log, f.name)
+        if isinstance(b, np.ndarray) and f.name not in ("t_ns", "gap_before"):
+            assert np.array_equal(a[: log.cycles], b, equal_nan=True), f.name
+    n = log.cycles
+    assert new.gap_before[n] and new.gap_before[2 * n]  # the 2 ms step between copies
+    # every gap of the old channels is one here (a skipped deadline is one too)
+    assert not np.any(log.gap_before & ~new.gap_before[:n])
+    res = replay(new)
+    assert res.exact and res.n_compared > 2 * log.cycles

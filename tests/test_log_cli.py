@@ -116,7 +116,8 @@ def test_export_candump_is_read_by_python_can(tmp_path: Path) -> None:
         assert (msg.is_fd, msg.is_extended_id) == (fd, ext)
         assert (msg.bitrate_switch, msg.error_state_indicator) == (brs, esi)
         assert msg.is_rx == (ch == "rx") and msg.channel == "vcan0"
-        assert msg.timestamp == pytest.approx((t0 + dt) * 1e-9, abs=1e-6)
+        # candump's microseconds (truncated), as a float of Unix epoch seconds
+        assert msg.timestamp == pytest.approx((t0 + dt) // 1000 * 1e-6, abs=5e-7)
     # python-can's own writer produces the same lines for these frames
     ref = tmp_path / "ref.log"
     with can.CanutilsLogWriter(str(ref)) as writer:

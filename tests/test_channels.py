@@ -33,9 +33,9 @@ from roller_rig.rig.sim import channels as sim_channels
 
 ROOT = Path(__file__).resolve().parents[1]
 CATALOGUES = (ROOT / "rig" / "daemon" / "channels.py", ROOT / "rig" / "sim" / "channels.py")
-RECORDER = ROOT / "rig" / "recording" / "recorder.py"
-"""Declares the recorder's own status channel (RECORDER_STATUS_TOPIC) and the default
-topics of its transition and fault helpers, beneath the catalogues."""
+RECORDER = (ROOT / "rig" / "recording" / "recorder.py", ROOT / "rig" / "recording" / "schema.py")
+"""Declare the recorder's own status channel (RECORDER_STATUS_TOPIC, schema.py) and the
+default topics of its transition and fault helpers (recorder.py), beneath the catalogues."""
 
 Catalogued = type[RecordChannel] | type[FrameChannel]
 
@@ -165,7 +165,7 @@ def test_no_module_outside_the_catalogues_spells_a_topic() -> None:
     found = [
         hit
         for path in sorted((ROOT / "rig").rglob("*.py"))
-        if path not in CATALOGUES and path != RECORDER
+        if path not in CATALOGUES and path not in RECORDER
         for hit in _topic_literals(path, topics)
     ]
     assert found == [], "topics spelled outside the catalogues:\n" + "\n".join(found)

@@ -60,7 +60,8 @@ def test_frames_keep_order_and_never_run_ahead(tmp_path: Path, channel: str) -> 
     gaps = [20.0, 5.0, 40.0, 10.0, 30.0, 15.0, 25.0]
     times = _frame_log(path, gaps)
     frames = recorded_frames(path)
-    assert [f.t_ns for f in frames] == times
+    off = logread.epoch_offset_ns(logread.read_info(path).metadata)  # log time: Unix epoch
+    assert [f.t_ns - off for f in frames] == times
     with can.Bus(interface="virtual", channel=channel) as rx, \
             can.Bus(interface="virtual", channel=channel) as tx:
         before = time.time()

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import time
 from pathlib import Path
 
 import numpy as np
@@ -12,6 +13,7 @@ import pytest
 
 from roller_rig.rig.cli import main
 from roller_rig.rig.errors import LogFormatError
+from roller_rig.rig.recording import reader as logread
 from roller_rig.rig.recording.recorder import Field, Recorder, RecorderConfig
 from roller_rig.rig.tools.replay import ReplayLog, load_replay_log, replay
 
@@ -125,3 +127,31 @@ def test_frf_from_a_log_is_finite(tmp_path: Path) -> None:
     mag = np.asarray(doc["magnitude_db"])
     assert mag.size > 10 and np.all(np.isfinite(mag))
     assert np.all(np.isfinite(doc["phase_deg"]))
+
+
+def test_the_fixed_layout_channel_replays_as_the_old_channels(
+    tmp_path: Path, log: ReplayLog
+) -> None:
+    """A recording in the current format (/ctrl/cycle, Unix epoch log times, written by
+    foxglove-sdk as the recorder writes, three copies of the reference one after the
+    other) loads from that one channel through its indexes with the values of the old
+    channels, re-seeds the state after each copy and replays exactly."""
+    from benchmod import load_bench
+
+    bench = load_bench("bench_replay")
+    path = bench.build_long_log(3, tmp_path / "three.mcap")
+    new = load_replay_log(path)
+    assert new.cycles == 3 * log.cycles
+    info = logread.read_info(path)
+    assert logread.epoch_offset_ns(info.metadata) > 0
+    assert abs(new.t_ns[0] * 1e-9 - time.time()) < 600.0  # Unix epoch, not monotonic
+    for f in dataclasses.fields(ReplayLog):
+        a, b = getattr(new, f.name), getattr(log, f.name)
+        if isinstance(b, np.ndarray) and f.name not in ("t_ns", "gap_before"):
+            assert np.array_equal(a[: log.cycles], b, equal_nan=True), f.name
+    n = log.cycles
+    assert new.gap_before[n] and new.gap_before[2 * n]  # the 2 ms step between copies
+    # every gap of the old channels is one here (a skipped deadline is one too)
+    assert not np.any(log.gap_before & ~new.gap_before[:n])
+    res = replay(new)
+    assert res.exact and res.n_compared > 2 * log.cycles

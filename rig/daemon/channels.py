@@ -22,6 +22,7 @@ from roller_rig.drivers.can_rig import RigHealth
 from roller_rig.rig.daemon.safety import SafetyInputs, SafetyOutput, Transition
 from roller_rig.rig.recording.catalogue import (
     FaultChannel,
+    FixedChannel,
     FrameChannel,
     RecordChannel,
     TransitionChannel,
@@ -155,6 +156,66 @@ class Torque(RecordChannel):
     def row(sent: TorqueCommand, out: SafetyOutput) -> tuple[float, float, float]:
         """The torque ``sent`` and the torque limit of the safety output ``out``."""
         return (sent.tau_f, sent.tau_r, out.torque_limit_Nm)
+
+
+class Cycle(FixedChannel):
+    """The controller's inputs and outputs of each cycle in one fixed-layout message:
+    what replay reads (rig/tools/replay.py), one numpy call for the whole topic."""
+
+    topic = "/ctrl/cycle"
+    schema = "rig/msg/ControlCycle"
+    description = "The controller's inputs and outputs of one cycle"
+    y_f = Field("y_f", unit="m", description="lateral displacement given to the controller")
+    psi_f = Field("psi_f", unit="rad", description="yaw angle given to the controller")
+    y_r = Field("y_r", unit="m", description="lateral displacement given to the controller")
+    psi_r = Field("psi_r", unit="rad", description="yaw angle given to the controller")
+    y_ref_f = Field("y_ref_f", unit="m", description="reference after the slew limit")
+    y_ref_r = Field("y_ref_r", unit="m", description="reference after the slew limit")
+    tau_f = Field("tau_f", unit="N m", description="torque sent, front bridge")
+    tau_r = Field("tau_r", unit="N m", description="torque sent, rear bridge")
+    torque_limit = Field("torque_limit", unit="N m", description="safety torque limit")
+    integrator_f = Field("integrator_f", unit="rad", description="outer PI integrator")
+    derivative_f = Field("derivative_f", unit="rad/s", description="filtered yaw rate")
+    integrator_r = Field("integrator_r", unit="rad", description="outer PI integrator")
+    derivative_r = Field("derivative_r", unit="rad/s", description="filtered yaw rate")
+    t_mono_ns = Field("t_mono_ns", "integer", "ns", "the cycle's deadline, monotonic clock")
+    controller_active = Field("controller_active", "boolean", description="enable flag")
+    valid_f = Field("valid_f", "boolean", description="controller inputs finite, front")
+    valid_r = Field("valid_r", "boolean", description="controller inputs finite, rear")
+
+    @staticmethod
+    def row(
+        m: LaserMeasurement,
+        ref: LateralReference,
+        sent: TorqueCommand,
+        out: SafetyOutput,
+        ctl: CascadeOutput,
+        t_ns: int,
+    ) -> tuple[float | int | bool, ...]:
+        """The measurement ``m``, the reference ``ref`` after the slew limit, the torque
+        ``sent``, the safety output ``out``, the controller output ``ctl`` and the
+        cycle's deadline ``t_ns`` (monotonic clock [ns]), in field order."""
+        f = ctl.front
+        b = ctl.rear
+        return (
+            m.y_f,
+            m.psi_f,
+            m.y_r,
+            m.psi_r,
+            ref.y_ref_f,
+            ref.y_ref_r,
+            sent.tau_f,
+            sent.tau_r,
+            out.torque_limit_Nm,
+            f.integrator,
+            f.derivative,
+            b.integrator,
+            b.derivative,
+            t_ns,
+            out.controller_active,
+            f.valid,
+            b.valid,
+        )
 
 
 class Safety(RecordChannel):
@@ -349,6 +410,7 @@ RECORDED: tuple[type[RecordChannel] | type[FrameChannel], ...] = (
     Reference,
     Cascade,
     Torque,
+    Cycle,
     Safety,
     Transitions,
     Faults,
@@ -371,6 +433,7 @@ class ChannelIds:
     reference: int
     cascade: int
     torque: int
+    cycle: int
     safety: int
     transitions: int
     faults: int
@@ -390,6 +453,7 @@ def register(recorder: Recorder, bus: str) -> ChannelIds:
         reference=Reference.register(recorder),
         cascade=Cascade.register(recorder),
         torque=Torque.register(recorder),
+        cycle=Cycle.register(recorder),
         safety=Safety.register(recorder),
         transitions=Transitions.register(recorder),
         faults=Faults.register(recorder),

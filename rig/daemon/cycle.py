@@ -35,6 +35,7 @@ from roller_rig.rig.daemon.channels import (
     BusHealth,
     Cascade,
     ChannelIds,
+    Cycle,
     Faults,
     Laser,
     Reference,
@@ -315,6 +316,7 @@ class DaemonCycle:
         push(ch.reference, t_ns, Reference.row(ref, target))
         push(ch.cascade, t_ns, Cascade.row(ctl))
         push(ch.torque, t_ns, Torque.row(self.command, out))
+        push(ch.cycle, t_ns, Cycle.row(m, ref, self.command, out, ctl, t_ns))
         push(ch.safety, t_ns, Safety.row(out, inputs))
         if k % self.timing_every == 0:
             push(ch.timing, t_ns, Timing.row(dt, stats, self.latency_ns))

@@ -1,7 +1,8 @@
 """The building blocks of a channel catalogue: each recorded channel declared once.
 
 A recording's channels are declared as subclasses of :class:`RecordChannel` (record
-channels: a JSON object per message) or :class:`FrameChannel` (raw CAN frames). A
+channels: a JSON object per message), :class:`FixedChannel` (a fixed-layout CDR
+message) or :class:`FrameChannel` (raw CAN frames). A
 declaration is a namespace, never instantiated: its topic, schema name, description
 and fields (:class:`rig.recording.recorder.Field` class attributes, in row order),
 next to the function that builds its row. The process that records registers it
@@ -60,6 +61,18 @@ class RecordChannel:
         return recorder.register_channel(
             cls.topic, cls.schema, cls.fields, description=cls.description
         )
+
+
+class FixedChannel(RecordChannel):
+    """A fixed-layout channel's declaration (CDR, schema encoding ros2msg: see
+    rig/recording/schema.py): like a record channel, its fields only of types number
+    (float64), integer (int64) and boolean, its schema a ros2msg name ``pkg/msg/Type``.
+    Every message has the same length; a reader decodes the topic in one numpy call."""
+
+    @classmethod
+    def register(cls, recorder: Recorder) -> int:
+        """Register the channel on ``recorder``; returns its id for ``Recorder.push``."""
+        return recorder.register_fixed_channel(cls.topic, cls.schema, cls.fields)
 
 
 class TransitionChannel(RecordChannel):

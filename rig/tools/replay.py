@@ -1,8 +1,10 @@
 """Controller replay: re-run the controller on a recording (``rig replay LOG.mcap``).
 
-docs/logging.md "Replay". The daemon records, every cycle and with the same log time,
-the controller's inputs and outputs (the channels of its catalogue,
-rig/daemon/channels.py; :data:`REQUIRED` names the topics and fields replay reads):
+docs/logging.md "Replay". The daemon records, every cycle, the controller's inputs and
+outputs in one fixed-layout message (:class:`~rig.daemon.channels.Cycle`, ``/ctrl/cycle``,
+the catalogue rig/daemon/channels.py; the whole topic decodes in one numpy call). Recordings without
+that channel (older ones) are read from the channels that carry the same values,
+every cycle with the same log time (:data:`REQUIRED` names their topics and fields):
 
 * :class:`~rig.daemon.channels.Laser`: the measurement given to the controller;
 * :class:`~rig.daemon.channels.Reference`: the reference after the slew limit;
@@ -66,7 +68,7 @@ from roller_rig.control.cascade import (
     params_from_document,
     step_bridge,
 )
-from roller_rig.rig.daemon.channels import Cascade, Laser, Reference, Safety, Torque
+from roller_rig.rig.daemon.channels import Cascade, Cycle, Laser, Reference, Safety, Torque
 from roller_rig.rig.errors import ConfigError, LogFormatError
 from roller_rig.rig.recording import reader as logread
 from roller_rig.rig.recording.catalogue import RecordChannel
@@ -100,8 +102,45 @@ COLUMNS: dict[str, dict[str, str]] = {
     ch.topic: {f.name: "bool" if f.type == "boolean" else "float" for f in fields}
     for ch, fields in _NEEDED
 }
-"""What :func:`load_replay_log` asks rig.logread.scan_log for: flags as bool, the rest as
-float64 (JSON null: NaN)."""
+"""What :func:`load_replay_log` asks rig.logread.scan_log for in a recording without
+:class:`Cycle`: flags as bool, the rest as float64 (JSON null: NaN)."""
+
+_CYCLE_FIELDS: tuple[Field, ...] = (
+    Cycle.y_f,
+    Cycle.psi_f,
+    Cycle.y_r,
+    Cycle.psi_r,
+    Cycle.y_ref_f,
+    Cycle.y_ref_r,
+    Cycle.controller_active,
+    Cycle.tau_f,
+    Cycle.tau_r,
+    Cycle.torque_limit,
+    Cycle.integrator_f,
+    Cycle.derivative_f,
+    Cycle.valid_f,
+    Cycle.integrator_r,
+    Cycle.derivative_r,
+    Cycle.valid_r,
+)
+"""The fields of :class:`Cycle` that carry the fields of :data:`_NEEDED`, in its order."""
+
+CYCLE_COLUMNS: dict[str, dict[str, str]] = {
+    Cycle.topic: {f.name: "bool" if f.type == "boolean" else "float" for f in _CYCLE_FIELDS}
+}
+"""The same values from the fixed-layout channel :class:`Cycle`."""
+
+
+def _as_channels(got: logread.TopicColumns) -> dict[str, logread.TopicColumns]:
+    """The columns of :class:`Cycle` as those of the channels of :data:`_NEEDED`."""
+    needed = [(ch, f) for ch, fields in _NEEDED for f in fields]
+    assert len(needed) == len(_CYCLE_FIELDS)
+    out: dict[str, logread.TopicColumns] = {}
+    for (ch, f), c in zip(needed, _CYCLE_FIELDS, strict=True):
+        cols = out.setdefault(ch.topic, logread.TopicColumns(got.t_ns, {}))
+        cols.values[f.name] = got.values[c.name]
+    return out
+
 
 Array = npt.NDArray[np.float64]
 
@@ -111,14 +150,16 @@ Array = npt.NDArray[np.float64]
 class ReplayLog:
     """A recording's controller inputs and outputs, one row per cycle.
 
-    t_ns: log time of each cycle [ns] (the daemon's deadline on the monotonic clock).
+    t_ns: log time of each cycle [ns] (Unix epoch in recordings with the epoch time base,
+        the daemon's monotonic deadline in older ones).
     y_f, psi_f, y_r, psi_r: measurement [m, rad] (NaN where the log has null).
     y_ref_f, y_ref_r: reference after the slew limit [m].
     torque_limit: the safety torque limit [N m]; enabled: the controller's enable flag.
     tau_f, tau_r: the logged torque commands [N m].
     integrator_f/_r [rad], derivative_f/_r [rad/s], valid_f/_r: logged internals.
-    gap_before: True where one or more cycles are missing before this row (a message of
-        this cycle or of one before it is in some of the channels but not all).
+    gap_before: True where one or more cycles are missing before this row (from
+        /ctrl/cycle: a step of more than 1.5 median periods; from the older channels: a
+        message of this cycle or of one before it is in some of the channels but not all).
     params: the controller parameters of the recording (its resolved configuration).
     config: the resolved configuration document stored in the log.
     path: the file; dropped: the recorder's queue drops (None if unknown).
@@ -176,7 +217,31 @@ def load_replay_log(path: str | Path) -> ReplayLog:
     Raises :class:`LogFormatError` naming the missing channel(s), field or attachment.
     """
     p = Path(path)
-    # one pass: info, the needed fields column by column, attachments
+    # the fixed-layout channel (a complete file: through its indexes, that topic only)
+    scan = logread.scan_log(p, columns=CYCLE_COLUMNS)
+    topics = {c.topic: c for c in scan.info.channels}
+    cycle = topics.get(Cycle.topic)
+    if cycle is not None:
+        absent = [f for f in CYCLE_COLUMNS[Cycle.topic] if f not in cycle.fields]
+        if absent:
+            raise LogFormatError(f"{p}: channel {Cycle.topic} has no field(s) {', '.join(absent)}")
+        if cycle.count == 0:
+            raise LogFormatError(f"{p}: channel {Cycle.topic} holds no message")
+        log = _join(
+            p,
+            _as_channels(scan.columns[Cycle.topic]),
+            _log_params(p, scan),
+            _log_config(p, scan),
+            scan.info.drops,
+        )
+        # a dropped message is a whole missing cycle: a step of more than 1.5 periods
+        dt = np.diff(log.t_ns)
+        if dt.size:
+            gap = log.gap_before.copy()
+            gap[1:] |= dt > 1.5 * float(np.median(dt))
+            log = dataclasses.replace(log, gap_before=gap)
+        return log
+    # an older recording: one channel per kind, every cycle at the same log time
     scan = logread.scan_log(p, columns=COLUMNS)
     info = scan.info
     topics = {c.topic: c for c in info.channels}
@@ -194,6 +259,11 @@ def load_replay_log(path: str | Path) -> ReplayLog:
     empty = [t for t in REQUIRED if topics[t].count == 0]
     if empty:
         raise LogFormatError(f"{p}: channel(s) {', '.join(empty)} hold no message")
+    return _join(p, scan.columns, _log_params(p, scan), _log_config(p, scan), info.drops)
+
+
+def _log_config(p: Path, scan: logread.LogScan) -> dict[str, Any]:
+    """The resolved configuration stored in the recording (attachment config.json)."""
     raw = scan.attachments.get("config.json")
     if raw is None:
         raise LogFormatError(
@@ -206,9 +276,12 @@ def load_replay_log(path: str | Path) -> ReplayLog:
         raise LogFormatError(f"{p}: attachment config.json is not JSON: {exc}") from exc
     if not isinstance(config, dict):
         raise LogFormatError(f"{p}: attachment config.json is not a JSON object")
-    params = params_from_log_config(config, str(p))
+    return config
 
-    return _join(p, scan.columns, params, config, info.drops)
+
+def _log_params(p: Path, scan: logread.LogScan) -> ControllerParams:
+    """The controller parameters of the recording's stored configuration."""
+    return params_from_log_config(_log_config(p, scan), str(p))
 
 
 def _join(

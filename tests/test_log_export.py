@@ -4,6 +4,8 @@ each format's resolution); old recordings (monotonic log time) and ambiguous fil
 
 from __future__ import annotations
 
+import re
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -12,10 +14,11 @@ import pytest
 from can.util import channel2int
 
 from roller_rig.rig.cli import main
+from roller_rig.rig.recording import reader as logread
 from roller_rig.rig.recording.recorder import Recorder, RecorderConfig
 
-T0 = 1_765_000_000_123_456_000  # 2025-12-06 [ns]: a Unix-time recording
-T0_OLD = 20_741_781_224_600  # an old recording's first log time: the monotonic clock [ns]
+OLD = Path(__file__).parent / "data" / "replay" / "reference.mcap"
+"""A recording made before log times were Unix epoch: its log times are the monotonic clock."""
 BUS = "can2"  # not python-can's default channel of any format
 
 
@@ -46,7 +49,10 @@ FRAMES = [
 ]
 
 
-def _record(path: Path, t0: int, frames: list[F], bus: str = BUS, tx_bus: str = "") -> None:
+def _record(path: Path, frames: list[F], bus: str = BUS, tx_bus: str = "") -> int:
+    """Record ``frames`` (pushed on the monotonic clock, as the daemon stamps them);
+    returns the Unix epoch log time [ns] of a frame with ``dt_ns = 0``."""
+    t0 = time.monotonic_ns()
     rec = Recorder(RecorderConfig(chunk_size=2048))
     ch = {
         "rx": rec.register_frame_channel("/can/rx", bus=bus, direction="rx"),
@@ -59,6 +65,7 @@ def _record(path: Path, t0: int, frames: list[F], bus: str = BUS, tx_bus: str = 
             f.brs, f.esi,
         )
     assert rec.stop().state == "stopped"
+    return t0 + logread.epoch_offset_ns(logread.read_info(path).metadata)
 
 
 def _export(tmp_path: Path, log: Path, fmt: str, *extra: str) -> Path:
@@ -98,20 +105,26 @@ def _check_frames(fmt: str, msgs: list[can.Message], frames: list[F], bus: str) 
 def test_export_reads_back_with_python_can(tmp_path: Path, fmt: str,
                                            capsys: pytest.CaptureFixture[str]) -> None:
     log = tmp_path / "r.mcap"
-    _record(log, T0, FRAMES)
+    t0 = _record(log, FRAMES)
     out = _export(tmp_path, log, fmt)
     assert capsys.readouterr().err == ""  # a Unix-time recording: no warning
     msgs = _read(fmt, out)
     _check_frames(fmt, msgs, FRAMES, BUS)
     got = [m.timestamp for m in msgs]
-    want = [(T0 + f.dt_ns) * 1e-9 for f in FRAMES]
+    want = [(t0 + f.dt_ns) * 1e-9 for f in FRAMES]
+    assert abs(want[0] - time.time()) < 600.0  # today's date, not the monotonic clock
     if fmt == "asc":
         # ASC: times after the first frame in microseconds; the start (its trigger
         # block's date) in milliseconds, read back with relative_timestamp=False.
-        first = T0 * 1e-9
+        first = t0 * 1e-9
         assert got == pytest.approx([w - first for w in want], abs=1e-6)
+        # The start date has milliseconds, but python-can 4.6.1's ASCWriter writes them
+        # without leading zeros (.81 for .081 s: docs/logging.md), so absolute times
+        # read back up to 1 s off when the start's milliseconds are below 100.
         absolute = [m.timestamp for m in _read(fmt, out, relative_timestamp=False)]
-        assert all(w - 1e-3 < a <= w + 1e-6 for a, w in zip(absolute, want, strict=True))
+        late = 0.9 if int(first * 1000) % 1000 < 100 else 0.0
+        assert all(w - 1e-3 < a <= w + late + 1e-6
+                   for a, w in zip(absolute, want, strict=True))
     else:
         # candump: microseconds; BLF: nanoseconds after a millisecond start, through
         # python-can's float seconds (about 0.2 us at today's Unix time)
@@ -120,17 +133,22 @@ def test_export_reads_back_with_python_can(tmp_path: Path, fmt: str,
 
 def test_candump_lines_are_candump_l(tmp_path: Path) -> None:
     log = tmp_path / "r.mcap"
-    _record(log, T0, FRAMES)
-    lines = _export(tmp_path, log, "candump").read_text().splitlines()
-    assert lines[0] == "(1765000000.123456) can2 123#DEADBEEF R"
-    assert lines[2] == "(1765000000.125456) can2 1ABCDEF0#0001020304050607 R"
-    assert lines[3] == "(1765000000.126456) can2 101##1000102030405060708090A0B T"
-    assert lines[6] == "(1765000000.130706) can2 20000080#0004000000000000"  # error frame
+    t0 = _record(log, FRAMES)
+    lines = [line.split(" ", 1) for line in
+             _export(tmp_path, log, "candump").read_text().splitlines()]
+    for (stamp, _), f in zip(lines, FRAMES, strict=True):
+        # "(seconds.microseconds)" of Unix time
+        assert re.fullmatch(r"\(\d{10}\.\d{6}\)", stamp), stamp
+        assert float(stamp[1:-1]) == pytest.approx((t0 + f.dt_ns) * 1e-9, abs=1e-6)
+    assert lines[0][1] == "can2 123#DEADBEEF R"
+    assert lines[2][1] == "can2 1ABCDEF0#0001020304050607 R"
+    assert lines[3][1] == "can2 101##1000102030405060708090A0B T"
+    assert lines[6][1] == "can2 20000080#0004000000000000"  # error frame
 
 
 def test_asc_to_stdout_is_complete(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
     log = tmp_path / "r.mcap"
-    _record(log, T0, FRAMES)
+    _record(log, FRAMES)
     assert main(["log", "export", str(log), "--format", "asc", "--topic", "/can/tx"]) == 0
     out = capsys.readouterr().out
     assert out.startswith("date ") and out.endswith("End TriggerBlock\n")
@@ -146,28 +164,28 @@ def test_asc_to_stdout_is_complete(capsys: pytest.CaptureFixture[str], tmp_path:
 def test_old_recording_warns_and_keeps_its_log_time(
     tmp_path: Path, fmt: str, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    log = tmp_path / "old.mcap"
-    _record(log, T0_OLD, FRAMES)
-    out = _export(tmp_path, log, fmt)
+    out = _export(tmp_path, OLD, fmt)
     err = capsys.readouterr().err
     assert err.startswith("warning: ") and "before 2000-01-01" in err
     assert "monotonic clock" in err and err.count("\n") == 1
+    frames = list(logread.iter_frames(OLD))
     msgs = _read(fmt, out)
-    _check_frames(fmt, msgs, FRAMES, BUS)
-    want = [(T0_OLD + f.dt_ns) * 1e-9 for f in FRAMES]
+    assert [m.arbitration_id for m in msgs] == [f.can_id for f in frames]
+    want = [f.t_ns * 1e-9 for f in frames]
     got = [m.timestamp for m in msgs]
     if fmt == "candump":
         assert got == pytest.approx(want, abs=1e-6)  # the monotonic clock as it was
     else:
         # ASC: after the first frame; BLF: after the first frame's millisecond, since
         # its header cannot hold a date before 1990
-        start = T0_OLD * 1e-9 if fmt == "asc" else (T0_OLD // 1_000_000) * 1e-3
+        t0 = frames[0].t_ns
+        start = t0 * 1e-9 if fmt == "asc" else (t0 // 1_000_000) * 1e-3
         assert got == pytest.approx([w - start for w in want], abs=1e-6)
 
 
 def test_blf_needs_a_file(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     log = tmp_path / "r.mcap"
-    _record(log, T0, FRAMES)
+    _record(log, FRAMES)
     assert main(["log", "export", str(log), "--format", "blf"]) == 2
     assert "--format blf needs -o/--output FILE" in capsys.readouterr().err
     bad = tmp_path / "no-such-dir" / "x.blf"
@@ -178,7 +196,7 @@ def test_blf_needs_a_file(tmp_path: Path, capsys: pytest.CaptureFixture[str]) ->
 def test_two_buses_on_one_asc_channel_warn(tmp_path: Path,
                                            capsys: pytest.CaptureFixture[str]) -> None:
     log = tmp_path / "r.mcap"
-    _record(log, T0, FRAMES, bus="can0", tx_bus="vcan0")
+    _record(log, FRAMES, bus="can0", tx_bus="vcan0")
     _export(tmp_path, log, "asc")
     err = capsys.readouterr().err
     assert "buses 'can0' and 'vcan0' are the same channel (1) in the ASC file" in err
@@ -192,8 +210,8 @@ def test_frames_out_of_time_order_warn(tmp_path: Path,
     log = tmp_path / "r.mcap"
     frames = [F("rx", 5_000, 0x10, b"\x01"), F("tx", 2_000, 0x11, b"\x02"),
               F("rx", 6_000, 0x12, b"\x03")]
-    _record(log, T0, frames)
+    t0 = _record(log, frames)
     out = _export(tmp_path, log, "blf")
     assert "1 frame(s) have a log time earlier" in capsys.readouterr().err
     got = [m.timestamp for m in _read("blf", out)]
-    assert got == pytest.approx([(T0 + f.dt_ns) * 1e-9 for f in frames], abs=1e-6)
+    assert got == pytest.approx([(t0 + f.dt_ns) * 1e-9 for f in frames], abs=1e-6)

@@ -11,6 +11,7 @@ stop, 1 if the control loop died, 2 for a configuration or start-up error.
 from __future__ import annotations
 
 import argparse
+import re
 import signal
 import threading
 import time
@@ -20,6 +21,14 @@ from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
     from roller_rig.rig.daemon.daemon import Daemon
+
+INSTANCE_PATTERN = re.compile(r"[A-Za-z0-9_-]{1,64}")
+"""What ``--instance`` accepts."""
+
+RECORDING_STOP_TIMEOUT_S = 10.0
+"""Longest wait for the recording's end at shutdown [s]: the queue written, the file
+finished. Past it the file is left unfinished (the recorder's status says so) and the
+process exits, well within the 15 s a supervisor such as `rig demo` waits."""
 
 NAME = "run"
 HELP = "run the rig daemon (control loop, safety, recorder, zenoh operator interface)"
@@ -39,6 +48,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="SECTION.KEY=VALUE",
         help="override a value, e.g. loop.sched_fifo_priority=80 "
         "(repeatable; value parsed as TOML)",
+    )
+    parser.add_argument(
+        "--instance",
+        default="",
+        metavar="ID",
+        help="an identifier the status reports with this process's pid, so that whoever "
+        "started the daemon (e.g. `rig demo`) can check it drives its own "
+        "(1-64 letters, digits, '-' or '_')",
     )
     parser.add_argument(
         "--duration",
@@ -63,8 +80,12 @@ def run(args: argparse.Namespace) -> int:
 
     if args.duration is not None and not args.duration > 0:
         raise ConfigError(f"--duration must be > 0 s, got {args.duration}")
+    if args.instance and not INSTANCE_PATTERN.fullmatch(args.instance):
+        raise ConfigError(
+            f"--instance {args.instance!r}: expected 1-64 letters, digits, '-' or '_'"
+        )
     cfg = load_rig_config(args.config, args.set)
-    daemon = Daemon(cfg)
+    daemon = Daemon(cfg, instance=args.instance)
     op = OperatorInterface(daemon)
     stop = threading.Event()
 
@@ -114,12 +135,25 @@ def run(args: argparse.Namespace) -> int:
                 break
             stop.wait(0.1)
     finally:
+        # The order: zero torque first (loop, bus), then the operator interface (its
+        # thread would otherwise keep publishing and taking the GIL from the recorder),
+        # then the recording, whose queue and file end need the CPU most.
+        t_stop = time.monotonic()
         try:
-            daemon.stop()  # zero torque and the DISABLED heartbeat first
+            daemon.stop_control()  # zero torque and the DISABLED heartbeat first
         finally:
-            op.close()  # the zenoh session, always (facts.md: else the process hangs)
-            for s, h in old.items():
-                signal.signal(s, h)
+            try:
+                t_op = time.monotonic()
+                op.close()  # the zenoh session, always: else the process hangs at exit
+                daemon.stop_phases["operator"] = time.monotonic() - t_op
+            finally:
+                try:
+                    daemon.stop(recording_timeout_s=RECORDING_STOP_TIMEOUT_S)
+                finally:
+                    for s, h in old.items():
+                        signal.signal(s, h)
+        phases = ", ".join(f"{k} {v:.2f} s" for k, v in daemon.stop_phases.items())
+        print(f"stop took {time.monotonic() - t_stop:.2f} s ({phases})", flush=True)
     _print_events(daemon)
     res = daemon.loop_result
     if res is not None:

@@ -23,6 +23,7 @@ from __future__ import annotations
 import collections
 import dataclasses
 import math
+import os
 import threading
 import time
 from collections.abc import Callable
@@ -51,6 +52,9 @@ class Daemon:
     sim: an in-process simulated rig, called as ``sim(t, dt)`` at the start of every
         cycle's read (tests and benchmarks; None on a real rig).
     apply_rt: apply the loop's real-time options (off in tests).
+    instance: an identifier given by whoever started this process (``rig run
+        --instance``); the status reports it with the process id, so a supervisor can
+        tell that the daemon answering is the one it started ("" = none given).
 
     :meth:`start` brings it up, :meth:`stop` brings it down with zero torque; both are
     called from the main thread. Others talk to the running loop only through
@@ -64,8 +68,10 @@ class Daemon:
         bus_factory: BusFactory | None = None,
         sim: Callable[[float, float], None] | None = None,
         apply_rt: bool = True,
+        instance: str = "",
     ) -> None:
         self.config = config
+        self.instance = instance
         try:
             self.dbc_text = config.bus.dbc_path.read_text()
         except OSError as exc:
@@ -112,6 +118,10 @@ class Daemon:
         """Why the loop thread ended, if it ended by an exception."""
         self.recorder_start_error = ""
         self._configured = False
+        self.stop_phases: dict[str, float] = {}
+        """How long each step of the shutdown took [s]: "loop" (the loop thread's
+        return), "bus" (zero torque, DISABLED heartbeat, bus closed), "recording" (the
+        queue written and the file finished); filled by :meth:`stop`."""
 
     # -- lifecycle ----------------------------------------------------------------------
     def start(self, *, run_loop: bool = True) -> None:
@@ -166,22 +176,46 @@ class Daemon:
         """What the real-time set-up reported (after the loop started)."""
         return self.loop.rt_results + self.recorder.ship_rt_results
 
-    def stop(self, timeout_s: float = 5.0) -> None:
-        """Stop the loop, send zero torque and a DISABLED heartbeat, close the bus and
-        finish the recording. Safe to call more than once and after a failed start."""
+    def stop_control(self, timeout_s: float = 5.0) -> None:
+        """Stop the loop, send zero torque and a DISABLED heartbeat and close the bus:
+        the part of :meth:`stop` the rig's safety needs, without finishing the
+        recording. Safe to call more than once and after a failed start.
+
+        timeout_s: longest wait for the loop thread to return [s] (it notices the
+        request within one period; a loop that does not is reported in :attr:`events`).
+        """
+        t0 = time.monotonic()
         self.loop.request_stop()
         thread = self._thread
         if thread is not None:
             thread.join(timeout_s)
             if thread.is_alive():
                 self.events.append(f"control loop did not stop within {timeout_s} s")
+        t1 = time.monotonic()
+        self.stop_phases.setdefault("loop", t1 - t0)
         if self._configured:
             # deactivate (ACTIVE only) sends zero torque and the DISABLED heartbeat.
             try:
                 self.iface.cleanup()
             finally:
                 self._configured = False
-        self.recorder.close()
+                self.stop_phases["bus"] = time.monotonic() - t1
+
+    def stop(self, timeout_s: float = 5.0, recording_timeout_s: float = 30.0) -> None:
+        """:meth:`stop_control`, then finish the recording. Safe to call more than once
+        and after a failed start.
+
+        recording_timeout_s: longest wait for the recorder to write what is queued and
+        finish the file [s]; past it the file is left unfinished and the reason is in
+        :attr:`events` and the recorder's status.
+        """
+        self.stop_control(timeout_s)
+        t0 = time.monotonic()
+        try:
+            self.recorder.close(recording_timeout_s)
+        except OperationError as exc:
+            self.events.append(f"recording not finished: {exc}")
+        self.stop_phases["recording"] = time.monotonic() - t0
 
     # -- the handoff (any thread but the loop) ------------------------------------------
     def submit(self, request: Request) -> LoopCommand:
@@ -268,6 +302,7 @@ class Daemon:
         if self.recorder_start_error and rec["state"] in ("idle", "failed"):
             rec["error"] = rec["error"] or self.recorder_start_error
         return {
+            "process": {"pid": os.getpid(), "instance": self.instance},
             "telemetry": self.telemetry(),
             "loop": summary.as_dict() if summary is not None else None,
             "loop_running": self.loop_alive,

@@ -7,18 +7,31 @@ the lateral reference, hold, step back, disable), prints progress and state in t
 terminal, stops both processes, and plots the run from the daemon's MCAP recording.
 Both processes record into the same directory (``<out>/recordings``): the daemon's file
 is tagged ``demo``, the plant simulator's ``plant``; the summary names both.
+
+The demo drives only its own processes. Its two children form an instance of their own
+(:class:`DemoInstance`): loopback ports for the operator interface, the bus and the
+plant's command port that the operating system reported free (or ports given
+explicitly, refused when taken), and key expressions of their own (operator key prefix
+``rig/demo-<id>``, bus channel ``demo-<id>``). The daemon is started with ``--instance
+<id>``; before the first command the demo checks that the daemon answering reports the
+pid of its child and that id (:func:`check_own_daemon`), and refuses to go on if not.
+A child that exits during the run stops the demo at once (:class:`Children` watches
+them), with the child, its exit status and its last output line in the message.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import os
+import secrets
 import signal
+import socket
 import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any
@@ -26,6 +39,12 @@ from typing import IO, Any
 from roller_rig.rig.errors import OperationError, RigError
 
 RIG = [sys.executable, "-m", "roller_rig.rig.cli"]
+HOST = "127.0.0.1"
+"""The demo's children listen on loopback only."""
+STOP_TIMEOUT_S = 15.0
+"""How long the demo waits for a child to exit after SIGTERM before it kills it [s]:
+above the daemon's own bound on finishing its recording (``rig run``,
+RECORDING_STOP_TIMEOUT_S)."""
 
 
 @dataclass(frozen=True)
@@ -42,6 +61,77 @@ class DemoScenario:
     attempts: int = 3  # runs of the scenario when a watchdog faults the rig mid-run
 
 
+QUICK_SCENARIO = DemoScenario(settle_s=0.5, hold_s=1.5, back_s=0.5)
+"""A shorter scenario (``rig demo --quick``, the tests): the same steps, less holding."""
+
+
+@dataclass(frozen=True)
+class DemoPorts:
+    """Loopback TCP ports for the demo's children; None: one the OS reports free.
+
+    operator: the daemon's operator interface; bus: the CAN bus over zenoh (the daemon
+    listens, the plant connects; unused on vcan); plant: the plant's command port.
+    """
+
+    operator: int | None = None
+    bus: int | None = None
+    plant: int | None = None
+
+
+@dataclass(frozen=True)
+class DemoInstance:
+    """The demo's own daemon and plant: an id and the ports they listen on."""
+
+    instance: str
+    """Random id: in the daemon's ``--instance``, its key prefix and the bus channel."""
+    operator_port: int
+    bus_port: int
+    plant_port: int
+
+    @property
+    def key_prefix(self) -> str:
+        """The daemon's operator key prefix (``[operator] key_prefix``)."""
+        return f"rig/demo-{self.instance}"
+
+    @property
+    def bus_channel(self) -> str:
+        """The zenoh bus channel (key expressions ``rig/can/<channel>/...``)."""
+        return f"demo-{self.instance}"
+
+    @staticmethod
+    def endpoint(port: int) -> str:
+        return f"tcp/{HOST}:{port}"
+
+
+@dataclass(frozen=True)
+class ChildCommands:
+    """The children's command lines, and the daemon's overrides (the demo's operator
+    client reads the daemon's configuration with them)."""
+
+    plant: tuple[str, ...]
+    daemon: tuple[str, ...]
+    daemon_overrides: tuple[str, ...]
+
+
+@dataclass(frozen=True)
+class FaultedRun:
+    """A run of the scenario that a watchdog ended in FAULT."""
+
+    run: int
+    attempts: int
+    phase: str
+    fault: str
+    """The daemon's fault reason (its safety state machine's watchdog)."""
+    source: str
+    """Which child the fault points at, and what it said."""
+
+    def __str__(self) -> str:
+        return (
+            f"run {self.run} of {self.attempts}: FAULT during '{self.phase}': {self.fault} "
+            f"({self.source})"
+        )
+
+
 @dataclass(frozen=True)
 class DemoResult:
     """What the demo leaves behind."""
@@ -55,13 +145,144 @@ class DemoResult:
     plant_recording: Path | None = None
     """The plant simulator's recording (None if it reported none)."""
     faulted_attempts: tuple[str, ...] = ()
-    """Why each earlier run of the scenario ended in FAULT (empty: the first run passed)."""
+    """Each earlier run of the scenario that ended in FAULT (:class:`FaultedRun` as
+    text: run, phase, fault, child); empty: the first run passed."""
 
 
 def vcan_available() -> bool:
     """True when a SocketCAN interface vcan0 exists and is up."""
     p = Path("/sys/class/net/vcan0/operstate")
     return p.exists() and p.read_text().strip() in ("up", "unknown")
+
+
+def port_taken(port: int) -> bool:
+    """True when TCP ``port`` on loopback cannot be bound (a process listens on it)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # TIME_WAIT is no owner
+        try:
+            s.bind((HOST, port))
+        except OSError:
+            return True
+    return False
+
+
+def claim_instance(ports: DemoPorts, transport: str) -> DemoInstance:
+    """A new instance id and its ports: the given ones, each checked free (RigError
+    naming the port and its option when one is taken or out of range), the others
+    free ports from the OS (bound together, so they differ, then released for the
+    children; a port taken in between makes that child fail to bind, which the demo
+    reports)."""
+    wanted = {"operator": ports.operator, "bus": ports.bus, "plant": ports.plant}
+    if transport == "vcan":
+        wanted["bus"] = wanted["bus"] or 0  # unused: no listener on the bus
+    given = [p for p in wanted.values() if p]
+    if len(set(given)) != len(given):
+        raise RigError(f"the demo's ports must differ, got {wanted}")
+    for name, port in wanted.items():
+        if port is None or (name == "bus" and transport == "vcan"):
+            continue
+        if not 1 <= port <= 65535:
+            raise RigError(f"--{name}-port {port}: expected 1..65535")
+        if port_taken(port):
+            raise RigError(
+                f"port {port} (--{name}-port) on {HOST} is taken by another process: "
+                "the demo runs only a daemon and plant of its own and does not drive "
+                "what listens there; give a free port or leave the option out"
+            )
+    socks: list[socket.socket] = []
+    try:
+        chosen: dict[str, int] = {}
+        for name, port in wanted.items():
+            if port is None:
+                s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+                socks.append(s)
+                s.bind((HOST, 0))
+                chosen[name] = int(s.getsockname()[1])
+            else:
+                chosen[name] = port
+    finally:
+        for s in socks:
+            s.close()
+    return DemoInstance(
+        instance=secrets.token_hex(6),
+        operator_port=chosen["operator"],
+        bus_port=chosen["bus"],
+        plant_port=chosen["plant"],
+    )
+
+
+def child_commands(
+    inst: DemoInstance, scenario: DemoScenario, transport: str, rec_dir: Path
+) -> ChildCommands:
+    """The command lines of ``rig plant`` and ``rig run`` for instance ``inst``."""
+    if transport == "vcan":
+        bus_overrides = ['bus.interface="socketcan"', 'bus.channel="vcan0"']
+    else:
+        bus_overrides = [
+            f'bus.channel="{inst.bus_channel}"',
+            f'bus.zenoh.listen=["{inst.endpoint(inst.bus_port)}"]',
+        ]
+    bus_set = [a for o in bus_overrides for a in ("--set", o)]
+    # The plant's loop on one core, the daemon's on the other where the machine has
+    # two; both loop threads under SCHED_FIFO where the operating system allows it
+    # (root, or RLIMIT_RTPRIO as deploy/rig-daemon.service sets): on a shared 2-core
+    # machine a normal-priority loop thread is preempted by its own and the other
+    # process's helper threads. Where it is refused, the processes say so (in their
+    # logs) and run without it.
+    rt = (
+        ["--set", f"loop.sched_fifo_priority={scenario.rt_priority}"]
+        if scenario.rt_priority
+        else []
+    )
+    two = (os.cpu_count() or 1) >= 2
+    # the plant records next to the daemon (its own tag, "plant", from config/plant-sim.toml)
+    plant = [
+        *RIG,
+        "plant",
+        "--quiet",
+        *bus_set,
+        "--set",
+        f'plant_sim.command.zenoh.listen=["{inst.endpoint(inst.plant_port)}"]',
+        "--set",
+        f"plant_sim.roller.v_R={scenario.v_R}",
+        "--set",
+        f'recorder.directory="{rec_dir}"',
+        *rt,
+        *(["--set", "loop.cpu_affinity=[0]"] if two else []),
+    ]
+    daemon_overrides = [
+        *bus_overrides,
+        f'operator.zenoh.listen=["{inst.endpoint(inst.operator_port)}"]',
+        f'operator.key_prefix="{inst.key_prefix}"',
+    ]
+    daemon = [
+        *RIG,
+        "run",
+        "--instance",
+        inst.instance,
+        *[a for o in daemon_overrides for a in ("--set", o)],
+        "--set",
+        f'recorder.directory="{rec_dir}"',
+        "--set",
+        'recorder.default_tag="demo"',
+        *rt,
+        *(["--set", "loop.cpu_affinity=[1]"] if two else []),
+    ]
+    return ChildCommands(tuple(plant), tuple(daemon), tuple(daemon_overrides))
+
+
+def check_own_daemon(status: Mapping[str, Any], pid: int, instance: str, where: str) -> None:
+    """RigError unless the daemon's ``status`` reports process ``pid`` and ``instance``:
+    the daemon answering on ``where`` is then not the demo's child."""
+    proc = status.get("process")
+    got_pid = proc.get("pid") if isinstance(proc, Mapping) else None
+    got_id = proc.get("instance") if isinstance(proc, Mapping) else None
+    if got_pid != pid or got_id != instance:
+        raise RigError(
+            f"the daemon answering on {where} is not the one this demo started (it reports "
+            f"pid {got_pid}, instance {got_id!r}; the demo's daemon is pid {pid}, instance "
+            f"{instance!r}): refusing to drive it"
+        )
 
 
 def _plant_recording(log: Path) -> Path | None:
@@ -78,23 +299,119 @@ def _plant_recording(log: Path) -> Path | None:
     return None
 
 
-def _spawn(args: list[str], log: IO[str]) -> subprocess.Popen[str]:
+def _last_line(log: Path, contains: str = "") -> str:
+    """The last non-empty line of ``log`` (containing ``contains``); "" if none."""
+    try:
+        lines = log.read_text(errors="replace").splitlines()
+    except OSError:
+        return ""
+    for line in reversed(lines):
+        if line.strip() and contains in line:
+            return line.strip()
+    return ""
+
+
+def _spawn(args: tuple[str, ...], log: IO[str]) -> subprocess.Popen[str]:
     # own process group: a Ctrl-C in the terminal goes to the demo, which stops both
     return subprocess.Popen(
-        args, stdout=log, stderr=subprocess.STDOUT, text=True, start_new_session=True
+        list(args), stdout=log, stderr=subprocess.STDOUT, text=True, start_new_session=True
     )
 
 
-def _stop(proc: subprocess.Popen[str], name: str, say: Callable[[str], None]) -> int:
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGTERM)
+def _exit_text(rc: int) -> str:
+    if rc < 0:
         try:
-            proc.wait(timeout=15.0)
-        except subprocess.TimeoutExpired:
-            say(f"{name} did not stop within 15 s after SIGTERM: killing it")
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait(timeout=5.0)
-    return proc.returncode
+            return f"was killed by {signal.Signals(-rc).name}"
+        except ValueError:
+            return f"was killed by signal {-rc}"
+    return f"exited with status {rc}"
+
+
+class Children:
+    """The demo's child processes, each watched by a thread blocked in ``wait()``: the
+    first exit sets :attr:`exited` at once, and every wait of the demo
+    (:meth:`sleep`, :meth:`check`) raises RigError naming that child."""
+
+    def __init__(self, out_dir: Path) -> None:
+        self.out_dir = out_dir
+        self.exited = threading.Event()
+        self.stopping = False
+        """Set when the demo stops its children itself (their exits are then expected)."""
+        self.procs: dict[str, subprocess.Popen[str]] = {}
+        self._first: tuple[str, int, float] | None = None
+        self._t0 = time.monotonic()
+        self._lock = threading.Lock()
+
+    def add(self, name: str, proc: subprocess.Popen[str]) -> None:
+        """Watch ``proc`` (``name``: "plant" or "daemon", also its log's name)."""
+        self.procs[name] = proc
+        threading.Thread(
+            target=self._watch, args=(name, proc), name=f"demo-watch-{name}", daemon=True
+        ).start()
+
+    def _watch(self, name: str, proc: subprocess.Popen[str]) -> None:
+        rc = proc.wait()
+        with self._lock:
+            if self._first is None:
+                self._first = (name, rc, time.monotonic())
+        self.exited.set()
+
+    def why(self) -> str:
+        """What the first child to exit did ("" while none did)."""
+        with self._lock:
+            first = self._first
+        if first is None:
+            return ""
+        name, rc, t = first
+        log = self.out_dir / f"{name}.log"
+        last = _last_line(log)
+        title = "plant simulator" if name == "plant" else "daemon"
+        return (
+            f"the {title} (pid {self.procs[name].pid}) {_exit_text(rc)} "
+            f"{t - self._t0:.1f} s after the demo started it"
+            + (f"; its last output: {last!r}" if last else "; no output")
+            + f"; see {log}"
+        )
+
+    def check(self) -> None:
+        """RigError if a child has exited (and the demo is not stopping them)."""
+        if self.exited.is_set() and not self.stopping:
+            raise RigError(self.why())
+
+    def sleep(self, seconds: float) -> None:
+        """Wait ``seconds`` [s]; RigError as soon as a child exits."""
+        if self.exited.wait(max(0.0, seconds)):
+            self.check()
+
+    def stop(self, say: Callable[[str], None]) -> dict[str, int]:
+        """Stop the children: SIGTERM to the daemon (it stops its loop with zero torque,
+        then finishes its recording), and to the plant simulator once the daemon has
+        exited or after 1 s (on a loaded machine the plant's loop would otherwise hold
+        the CPU the daemon's recording writer needs); a child still running
+        STOP_TIMEOUT_S after its SIGTERM is killed. Returns name -> exit status."""
+        self.stopping = True
+        order = [n for n in ("daemon", "plant") if n in self.procs]
+        codes: dict[str, int] = {}
+        for i, name in enumerate(order):
+            proc = self.procs[name]
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGTERM)
+            if i == 0 and len(order) > 1:
+                with contextlib.suppress(subprocess.TimeoutExpired):
+                    proc.wait(timeout=1.0)
+        for name in order:
+            proc = self.procs[name]
+            try:
+                proc.wait(timeout=STOP_TIMEOUT_S)
+            except subprocess.TimeoutExpired:
+                say(
+                    f"demo: the {name} did not stop within {STOP_TIMEOUT_S:g} s after "
+                    "SIGTERM: killing it"
+                )
+                os.killpg(proc.pid, signal.SIGKILL)
+                proc.wait(timeout=5.0)
+            codes[name] = proc.returncode
+        return codes
 
 
 class _Progress:
@@ -121,16 +438,43 @@ class _Progress:
             return dict(self.latest)
 
 
-def _line(doc: dict[str, Any], phase: str) -> str:
-    def mm(k: str) -> str:
-        v = doc.get(k)
-        return "   --   " if v is None else f"{v * 1e3:+7.3f}"
+class _Faulted(RigError):
+    """The rig went to FAULT during a phase of the scenario."""
 
+    def __init__(self, phase: str, fault: str) -> None:
+        super().__init__(f"the rig went to FAULT during '{phase}': {fault}; torque is zero")
+        self.phase = phase
+        self.fault = fault
+
+
+def fault_source(fault: str, children: Children, plant_log: Path, since: int) -> str:
+    """Which child a watchdog ``fault`` of the daemon points at, with what the plant
+    simulator printed about its own timing after byte ``since`` of ``plant_log``."""
+    d = children.procs.get("daemon")
+    p = children.procs.get("plant")
+    dpid = d.pid if d is not None else "?"
+    ppid = p.pid if p is not None else "?"
+    if "loop overruns" in fault:
+        return f"from the daemon (pid {dpid}): its own control loop overran"
+    said = ""
+    try:
+        with plant_log.open(errors="replace") as f:
+            f.seek(since)
+            lines = [ln.strip() for ln in f if "warning" in ln]
+        if lines:
+            said = f"; the plant simulator said: {lines[-1]!r}"
+    except OSError:
+        pass
+    if any(k in fault for k in ("laser", "plant heartbeat", "converter", "end-to-end")):
+        return (
+            f"from the plant simulator (pid {ppid}): its frames reached the daemon "
+            f"(pid {dpid}) late, out of sequence or not at all{said}"
+        )
+    if "bus-off" in fault:
+        return f"from the bus: the daemon (pid {dpid}) saw a bus-off{said}"
     return (
-        f"[{phase:<12}] {doc.get('state', '?'):<9} y_ref {mm('y_ref_f')} mm  "
-        f"y_f {mm('y_f')} mm  y_r {mm('y_r')} mm  "
-        f"tau_f {doc.get('tau_f', 0.0):+6.2f}  tau_r {doc.get('tau_r', 0.0):+6.2f} N m  "
-        f"limit {doc.get('torque_limit_Nm', 0.0):4.1f}"
+        f"from the closed loop: the daemon (pid {dpid}) measured the plant simulator "
+        f"(pid {ppid}) outside its limits{said}"
     )
 
 
@@ -139,8 +483,11 @@ def run_demo(
     scenario: DemoScenario,
     transport: str = "auto",
     say: Callable[[str], None] = print,
+    ports: DemoPorts = DemoPorts(),
 ) -> DemoResult:
-    """Run the main job; returns what it produced. Raises RigError on failure."""
+    """Run the main job on an instance of its own (see the module's docstring); returns
+    what it produced. Raises RigError on failure, before starting anything when a port
+    it was given is taken."""
     from roller_rig.rig.daemon.client import OperatorClient
     from roller_rig.rig.daemon.config import load_rig_config
 
@@ -150,66 +497,38 @@ def run_demo(
         raise RigError(f"unknown transport {transport!r}; use auto, zenoh or vcan")
     if transport == "vcan" and not vcan_available():
         raise RigError("transport vcan: no SocketCAN interface vcan0 is up on this machine")
+    inst = claim_instance(ports, transport)
     out_dir.mkdir(parents=True, exist_ok=True)
-    bus_overrides = (
-        ['bus.interface="socketcan"', 'bus.channel="vcan0"'] if transport == "vcan" else []
-    )
-    bus_set = [a for o in bus_overrides for a in ("--set", o)]
     rec_dir = out_dir / "recordings"
-    # The plant's loop on one core, the daemon's on the other (issue 5: "with the plant
-    # simulator on the other core"), where the machine has two; both loop threads
-    # under SCHED_FIFO where the operating system allows it (root, or RLIMIT_RTPRIO as
-    # deploy/rig-daemon.service sets): on a shared 2-core machine a normal-priority loop
-    # thread is preempted by its own and the other process's helper threads. Where it
-    # is refused, the processes say so (in their logs) and run without it.
-    rt = (
-        ["--set", f"loop.sched_fifo_priority={scenario.rt_priority}"]
-        if scenario.rt_priority
-        else []
-    )
-    two = (os.cpu_count() or 1) >= 2
-    # the plant records next to the daemon (its own tag, "plant", from config/plant-sim.toml)
-    plant_cmd = [
-        *RIG,
-        "plant",
-        "--quiet",
-        *bus_set,
-        "--set",
-        f"plant_sim.roller.v_R={scenario.v_R}",
-        "--set",
-        f'recorder.directory="{rec_dir}"',
-        *rt,
-        *(["--set", "loop.cpu_affinity=[0]"] if two else []),
-    ]
-    daemon_cmd = [
-        *RIG,
-        "run",
-        *bus_set,
-        "--set",
-        f'recorder.directory="{rec_dir}"',
-        "--set",
-        'recorder.default_tag="demo"',
-        *rt,
-        *(["--set", "loop.cpu_affinity=[1]"] if two else []),
-    ]
-    cfg = load_rig_config(None, bus_overrides)
+    cmds = child_commands(inst, scenario, transport, rec_dir)
+    cfg = load_rig_config(None, cmds.daemon_overrides)
+    where = f"{inst.endpoint(inst.operator_port)} (keys {inst.key_prefix}/...)"
     progress = _Progress()
-    plant_log = (out_dir / "plant.log").open("w")
+    plant_log_path = out_dir / "plant.log"
+    plant_log = plant_log_path.open("w")
     daemon_log = (out_dir / "daemon.log").open("w")
     say(
         f"demo: bus on {transport}"
-        + (" (SocketCAN vcan0)" if transport == "vcan" else " (zenoh on loopback)")
-        + f", roller at v_R = {scenario.v_R:g} m/s; logs in {out_dir}/"
+        + (
+            " (SocketCAN vcan0)"
+            if transport == "vcan"
+            else f" (zenoh on {inst.endpoint(inst.bus_port)}, channel {inst.bus_channel})"
+        )
+        + f", roller at v_R = {scenario.v_R:g} m/s; instance {inst.instance}: operator on "
+        f"{where}, plant commands on {inst.endpoint(inst.plant_port)}; logs in {out_dir}/"
     )
-    plant = _spawn(plant_cmd, plant_log)
-    say(f"demo: plant simulator started (pid {plant.pid}): {' '.join(plant_cmd[2:])}")
-    daemon = _spawn(daemon_cmd, daemon_log)
-    say(f"demo: rig daemon started (pid {daemon.pid}): {' '.join(daemon_cmd[2:])}")
+    children = Children(out_dir)
+    plant = _spawn(cmds.plant, plant_log)
+    children.add("plant", plant)
+    say(f"demo: plant simulator started (pid {plant.pid}): {' '.join(cmds.plant[2:])}")
+    daemon = _spawn(cmds.daemon, daemon_log)
+    children.add("daemon", daemon)
+    say(f"demo: rig daemon started (pid {daemon.pid}): {' '.join(cmds.daemon[2:])}")
     client: OperatorClient | None = None
     recording: Path | None = None
     t0 = time.monotonic()
     failure: RigError | None = None
-    faulted: list[str] = []
+    faulted: list[FaultedRun] = []
     since_ns = 0
     try:
         client = OperatorClient(cfg.operator)
@@ -217,35 +536,45 @@ def run_demo(
             client.subscribe("telemetry/state", progress.on_state),
             client.subscribe("events/transition", progress.on_transition),
         ]
-        try:
-            client.wait_for_daemon(scenario.ready_timeout_s)
-        except OperationError as exc:
-            raise RigError(f"{exc}; see {out_dir}/daemon.log") from exc
+        deadline = t0 + scenario.ready_timeout_s
+        while True:
+            children.check()
+            try:
+                client.wait_for_daemon(0.5)
+                break
+            except OperationError as exc:
+                if time.monotonic() > deadline:
+                    raise RigError(f"{exc}; see {out_dir}/daemon.log") from exc
         say(f"demo: daemon answering after {time.monotonic() - t0:.1f} s")
+
+        def ask(call: Callable[[], dict[str, Any]], what: str) -> dict[str, Any]:
+            children.check()
+            try:
+                return call()
+            except OperationError as exc:
+                # a child that died meanwhile is the reason, not the missing answer
+                children.exited.wait(0.5)
+                children.check()
+                raise RigError(f"{what}: {exc}") from exc
+
+        def own_status() -> dict[str, Any]:
+            assert client is not None
+            c = client
+            st = ask(lambda: c.status(1.0), "status")
+            check_own_daemon(st, daemon.pid, inst.instance, where)
+            return st
 
         def hold(seconds: float, phase: str, running: bool = False) -> None:
             end = time.monotonic() + seconds
             while True:
-                if running and progress.snapshot().get("state") == "FAULT":
-                    raise RigError(
-                        f"the rig went to FAULT during '{phase}': "
-                        f"{progress.snapshot().get('fault')}; torque is zero"
-                    )
-                for name, log, proc in (
-                    ("plant simulator", "plant", plant),
-                    ("daemon", "daemon", daemon),
-                ):
-                    if proc.poll() is not None:
-                        raise RigError(
-                            f"the {name} exited with status {proc.returncode}; "
-                            f"see {out_dir}/{log}.log"
-                        )
                 doc = progress.snapshot()
+                if running and doc.get("state") == "FAULT":
+                    raise _Faulted(phase, str(doc.get("fault")))
                 if doc:
                     say(_line(doc, phase))
                 if time.monotonic() >= end:
                     return
-                time.sleep(min(0.25, max(0.0, end - time.monotonic())))
+                children.sleep(min(0.25, max(0.0, end - time.monotonic())))
 
         def wait_state(want: str, timeout: float) -> None:
             end = time.monotonic() + timeout
@@ -258,8 +587,7 @@ def run_demo(
                 if time.monotonic() > end:
                     why = ""
                     try:
-                        assert client is not None
-                        st = client.status()
+                        st = own_status()
                         why = "; ".join(
                             filter(
                                 None,
@@ -279,17 +607,22 @@ def run_demo(
                     )
                 hold(0.25, f"wait {want}")
 
-        def command(name: str, args: dict[str, Any] | None = None) -> None:
+        def command(name: str, args: dict[str, Any] | None = None, must: bool = True) -> None:
             assert client is not None
-            ans = client.command(name, args)
+            c = client
+            ans = ask(lambda: c.command(name, args, wait_s=1.0), name)
             say(
                 f"demo: {name} {args or ''} -> "
                 f"{'accepted' if ans.get('accepted') else 'refused'}: {ans.get('reason', '')}"
             )
-            if not ans.get("accepted"):
+            if must and not ans.get("accepted"):
                 raise RigError(f"the daemon refused {name}: {ans.get('reason')}")
 
-        status = client.status()
+        status = own_status()
+        say(
+            f"demo: the daemon answering is the demo's own (pid {daemon.pid}, instance "
+            f"{inst.instance})"
+        )
         rec = status.get("recorder", {})
         if rec.get("path"):
             recording = Path(rec["path"])
@@ -303,19 +636,15 @@ def run_demo(
                 wait_state("READY", first_timeout)
                 return
             except RigError:
+                children.check()
                 if progress.snapshot().get("state") != "FAULT":
                     raise
-            assert client is not None
             for _ in range(6):
                 say(
                     f"demo: the daemon is in FAULT ({progress.snapshot().get('fault', '')}); "
                     "resetting it"
                 )
-                ans = client.command("reset")
-                say(
-                    f"demo: reset -> {'accepted' if ans.get('accepted') else 'refused'}: "
-                    f"{ans.get('reason', '')}"
-                )
+                command("reset", must=False)
                 end = time.monotonic() + 1.5
                 while time.monotonic() < end:
                     if progress.snapshot().get("state") == "READY":
@@ -329,29 +658,46 @@ def run_demo(
         reset_until_ready(scenario.ready_timeout_s)
         # The scenario. On this kind of machine both processes are sometimes held off
         # their CPUs for several ms at once (the hypervisor); the daemon's watchdogs then
-        # fault the rig, as they must. The demo says so, resets the fault like an
-        # operator, and runs the scenario again, up to `attempts` times; the summary and
-        # the settling time are those of the run that completed.
+        # fault the rig, as they must. The demo says which run faulted, why and which
+        # child the fault points at, resets the fault like an operator, and runs the
+        # scenario again, up to `attempts` times; the summary and the settling time are
+        # those of the run that completed.
+        steps: tuple[tuple[str, Callable[[], None]], ...] = (
+            ("enable", lambda: command("enable")),
+            ("running", lambda: hold(scenario.settle_s, "running", running=True)),
+            ("ref step", lambda: command("ref", {"y": scenario.step_y, "bridge": "both"})),
+            ("step", lambda: hold(scenario.hold_s, "step", running=True)),
+            ("ref back", lambda: command("ref", {"y": 0.0, "bridge": "both"})),
+            ("step back", lambda: hold(scenario.back_s, "step back", running=True)),
+            ("disable", lambda: command("disable")),
+            ("disabled", lambda: hold(0.3, "disabled")),
+        )
         for attempt in range(1, scenario.attempts + 1):
             since_ns = time.monotonic_ns()
+            plant_log.flush()
+            plant_pos = plant_log_path.stat().st_size
+            phase = "status"
             try:
-                command("enable")
-                hold(scenario.settle_s, "running", running=True)
-                command("ref", {"y": scenario.step_y, "bridge": "both"})
-                hold(scenario.hold_s, "step", running=True)
-                command("ref", {"y": 0.0, "bridge": "both"})
-                hold(scenario.back_s, "step back", running=True)
-                command("disable")
-                hold(0.3, "disabled")
+                own_status()
+                for name, step in steps:
+                    phase = name
+                    step()
                 break
             except RigError as exc:
-                if progress.snapshot().get("state") != "FAULT" or attempt == scenario.attempts:
+                children.check()
+                state = progress.snapshot()
+                if state.get("state") != "FAULT" or attempt == scenario.attempts:
                     raise
-                faulted.append(str(exc))
-                say(
-                    f"demo: run {attempt} of {scenario.attempts} ended in FAULT ({exc}); "
-                    "resetting and running the scenario again"
+                fault = str(state.get("fault") or exc)
+                run = FaultedRun(
+                    attempt,
+                    scenario.attempts,
+                    exc.phase if isinstance(exc, _Faulted) else phase,
+                    fault,
+                    fault_source(fault, children, plant_log_path, plant_pos),
                 )
+                faulted.append(run)
+                say(f"demo: {run}; resetting and running the scenario again")
                 command("ref", {"y": 0.0, "bridge": "both"})
                 reset_until_ready(5.0)
         # the daemon stops its loop, then closes the recording, on SIGTERM (below)
@@ -362,13 +708,19 @@ def run_demo(
     finally:
         if client is not None:
             client.close()
-        rc_d = _stop(daemon, "daemon", say)
-        rc_p = _stop(plant, "plant simulator", say)
+        codes = children.stop(say)
         plant_log.close()
         daemon_log.close()
-        say(f"demo: daemon exited with {rc_d}, plant simulator with {rc_p}")
-    plant_rec = _plant_recording(out_dir / "plant.log")
+        say(
+            f"demo: daemon {_exit_text(codes['daemon'])}, plant simulator "
+            f"{_exit_text(codes['plant'])}"
+        )
+        stop_line = _last_line(out_dir / "daemon.log", "stop took")
+        if stop_line:
+            say(f"demo: daemon: {stop_line}")
+    plant_rec = _plant_recording(plant_log_path)
     if failure is not None:
+        say(f"demo: stopped: {failure}")
         # leave the plot of what was recorded: it shows where the run went wrong
         if recording is not None and recording.exists():
             try:
@@ -388,9 +740,22 @@ def run_demo(
     if faulted:
         say(
             f"demo: passed on run {len(faulted) + 1} of {scenario.attempts}; earlier runs "
-            "ended in FAULT: " + "; ".join(faulted)
+            "ended in FAULT: " + "; ".join(map(str, faulted))
         )
-    return dataclasses.replace(result, faulted_attempts=tuple(faulted))
+    return dataclasses.replace(result, faulted_attempts=tuple(map(str, faulted)))
+
+
+def _line(doc: dict[str, Any], phase: str) -> str:
+    def mm(k: str) -> str:
+        v = doc.get(k)
+        return "   --   " if v is None else f"{v * 1e3:+7.3f}"
+
+    return (
+        f"[{phase:<12}] {doc.get('state', '?'):<9} y_ref {mm('y_ref_f')} mm  "
+        f"y_f {mm('y_f')} mm  y_r {mm('y_r')} mm  "
+        f"tau_f {doc.get('tau_f', 0.0):+6.2f}  tau_r {doc.get('tau_r', 0.0):+6.2f} N m  "
+        f"limit {doc.get('torque_limit_Nm', 0.0):4.1f}"
+    )
 
 
 def _summarise(

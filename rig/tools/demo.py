@@ -616,6 +616,9 @@ def run_demo(
                 f"{'accepted' if ans.get('accepted') else 'refused'}: {ans.get('reason', '')}"
             )
             if must and not ans.get("accepted"):
+                if ans.get("state") == "FAULT":
+                    # a watchdog faulted the rig before the command (telemetry lags)
+                    raise _Faulted(name, str(ans.get("reason")))
                 raise RigError(f"the daemon refused {name}: {ans.get('reason')}")
 
         status = own_status()
@@ -686,9 +689,10 @@ def run_demo(
             except RigError as exc:
                 children.check()
                 state = progress.snapshot()
-                if state.get("state") != "FAULT" or attempt == scenario.attempts:
+                in_fault = isinstance(exc, _Faulted) or state.get("state") == "FAULT"
+                if not in_fault or attempt == scenario.attempts:
                     raise
-                fault = str(state.get("fault") or exc)
+                fault = str(state.get("fault") or (exc.fault if isinstance(exc, _Faulted) else exc))
                 run = FaultedRun(
                     attempt,
                     scenario.attempts,
@@ -705,6 +709,7 @@ def run_demo(
             s.undeclare()
     except RigError as exc:
         failure = exc
+        say(f"demo: stopping: {exc}")
     finally:
         if client is not None:
             client.close()
@@ -720,7 +725,6 @@ def run_demo(
             say(f"demo: daemon: {stop_line}")
     plant_rec = _plant_recording(plant_log_path)
     if failure is not None:
-        say(f"demo: stopped: {failure}")
         # leave the plot of what was recorded: it shows where the run went wrong
         if recording is not None and recording.exists():
             try:

@@ -41,6 +41,9 @@ from roller_rig.rig.errors import OperationError, RigError
 RIG = [sys.executable, "-m", "roller_rig.rig.cli"]
 HOST = "127.0.0.1"
 """The demo's children listen on loopback only."""
+WRITER_WAIT_S = 60.0
+"""How long the demo waits for the daemon's recording writer process to finish the
+file when the daemon exited before it did [s] (a loaded machine)."""
 STOP_TIMEOUT_S = 15.0
 """How long the demo waits for a child to exit after SIGTERM before it kills it [s]:
 above the daemon's own bound on finishing its recording (``rig run``,
@@ -723,6 +726,8 @@ def run_demo(
         stop_line = _last_line(out_dir / "daemon.log", "stop took")
         if stop_line:
             say(f"demo: daemon: {stop_line}")
+        if recording is not None and _last_line(out_dir / "daemon.log", "recording not finished"):
+            _await_recording(recording, say)
     plant_rec = _plant_recording(plant_log_path)
     if failure is not None:
         # leave the plot of what was recorded: it shows where the run went wrong
@@ -747,6 +752,27 @@ def run_demo(
             "ended in FAULT: " + "; ".join(map(str, faulted))
         )
     return dataclasses.replace(result, faulted_attempts=tuple(map(str, faulted)))
+
+
+def _await_recording(path: Path, say: Callable[[str], None]) -> None:
+    """Wait (at most WRITER_WAIT_S) for the recording's writer process, which outlives a
+    daemon that stopped waiting for it, to finish the file."""
+    from roller_rig.rig.recording.reader import read_info
+
+    say(
+        f"demo: the daemon exited before its recording writer finished {path}; waiting "
+        f"up to {WRITER_WAIT_S:g} s for the writer process to end the file"
+    )
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < WRITER_WAIT_S:
+        try:
+            if read_info(path).complete:
+                say(f"demo: {path.name} finished {time.monotonic() - t0:.1f} s later")
+                return
+        except (RigError, OSError, ValueError):
+            pass  # not readable yet
+        time.sleep(1.0)
+    say(f"demo: {path.name} still not finished after {WRITER_WAIT_S:g} s; plotting what it has")
 
 
 def _line(doc: dict[str, Any], phase: str) -> str:

@@ -121,7 +121,8 @@ class Daemon:
         self.stop_phases: dict[str, float] = {}
         """How long each step of the shutdown took [s]: "loop" (the loop thread's
         return), "bus" (zero torque, DISABLED heartbeat, bus closed), "recording" (the
-        queue written and the file finished); filled by :meth:`stop`."""
+        queue written and the file finished); filled by :meth:`stop_control` and
+        :meth:`stop` (``rig run`` adds "operator", the operator interface's close)."""
 
     # -- lifecycle ----------------------------------------------------------------------
     def start(self, *, run_loop: bool = True) -> None:
@@ -206,8 +207,9 @@ class Daemon:
         and after a failed start.
 
         recording_timeout_s: longest wait for the recorder to write what is queued and
-        finish the file [s]; past it the file is left unfinished and the reason is in
-        :attr:`events` and the recorder's status.
+        finish the file [s]; past it this returns with the reason in :attr:`events`
+        (with the recorder's writer process, that process still finishes the file
+        with what it has received, after this process exits).
         """
         self.stop_control(timeout_s)
         t0 = time.monotonic()

@@ -237,3 +237,32 @@ def test_demo_stops_when_its_plant_is_killed(tmp_path: Path) -> None:
     assert d.proc.returncode == 2  # a RigError: `error: ...`
     assert "error: the plant simulator" in out
     assert "daemon exited with status 0" in out  # its own daemon stopped cleanly
+
+
+def test_a_faulted_run_names_the_run_the_phase_the_fault_and_the_child(tmp_path: Path) -> None:
+    from roller_rig.rig.tools.demo import Children, FaultedRun, fault_source
+
+    kids = Children(tmp_path)
+    procs = {n: subprocess.Popen([sys.executable, "-c", "pass"]) for n in ("plant", "daemon")}
+    for name, proc in procs.items():
+        kids.add(name, proc)
+    log = tmp_path / "plant.log"
+    log.write_text("plant: old line\nwarning: plant loop: 2 loop overrun(s) in the last "
+                   "1000 cycles (more than 0), 5 deadline(s) skipped\n")
+    e2e = fault_source("4 end-to-end check failures (more than 3)", kids, log, 0)
+    assert f"from the plant simulator (pid {procs['plant'].pid})" in e2e
+    assert "the plant simulator said: 'warning: plant loop: 2 loop overrun(s)" in e2e
+    # only what the plant printed after the run started counts
+    assert "said" not in fault_source("converter fault", kids, log, log.stat().st_size)
+    own = fault_source("3 loop overruns in the overrun window (more than 2)", kids, log, 0)
+    assert own == f"from the daemon (pid {procs['daemon'].pid}): its own control loop overran"
+    run = FaultedRun(2, 3, "step back", "4 end-to-end check failures (more than 3)", e2e)
+    assert str(run).startswith(
+        "run 2 of 3: FAULT during 'step back': 4 end-to-end check failures (more than 3) "
+        f"(from the plant simulator (pid {procs['plant'].pid})"
+    )
+    for proc in procs.values():
+        proc.wait(10)
+    kids.exited.wait(10)
+    with pytest.raises(RigError, match=r"exited with status 0 .* after the demo started it"):
+        kids.check()

@@ -18,7 +18,7 @@ from typing import Any, cast
 
 import can
 
-from roller_rig.drivers.can_link import BusFactory, CanLink
+from roller_rig.drivers.can_link import BusFactory, CanLink, OtherHandler
 from roller_rig.drivers.codec import Codec
 from roller_rig.drivers.interface import CommandT, HardwareInterface
 from roller_rig.drivers.registry import BusConfig
@@ -64,7 +64,11 @@ class CanInterface(HardwareInterface[CommandT]):
     cfg: the ``[bus]`` configuration; codec: the compiled DBC (default: from
     ``cfg.dbc_path``); rx / tx: names of the frames consumed / sent (the link's receive
     filters are exactly the consumed ids); bus_factory: builds the bus from the receive
-    filters instead of :func:`drivers.registry.open_bus` (tests).
+    filters instead of :func:`drivers.registry.open_bus` (tests); watch: names of frames
+    received without an E2E check (:class:`drivers.can_link.CanLink`).
+
+    A subclass that wants the frames failing their E2E check, and the watched ones, sets
+    :attr:`_on_other` (a :data:`drivers.can_link.OtherHandler`) in its ``__init__``.
 
     A subclass calls ``self._reset_data(0.0)`` at the end of its ``__init__``, once its
     own attributes exist.
@@ -77,10 +81,12 @@ class CanInterface(HardwareInterface[CommandT]):
         rx: Iterable[str],
         tx: Iterable[str],
         bus_factory: BusFactory | None = None,
+        watch: Iterable[str] = (),
     ) -> None:
         super().__init__()
         self.codec = codec if codec is not None else Codec.from_file(cfg.dbc_path)
-        self.link = CanLink(cfg, self.codec, rx, tx, bus_factory)
+        self.link = CanLink(cfg, self.codec, rx, tx, bus_factory, watch)
+        self._on_other: OtherHandler | None = None
         self.frame_tap: FrameTap | None = None
         """Optional observer of every raw frame in and out (:data:`FrameTap`), e.g. for
         recording; set it before :meth:`configure`. None (the default) costs nothing."""
@@ -118,7 +124,7 @@ class CanInterface(HardwareInterface[CommandT]):
         then run every receiver's timeout check (counts timeout episodes as they
         happen). False if receiving failed. Never raises."""
         self._t = t
-        ok = self.link.drain(t, self._on_frame)
+        ok = self.link.drain(t, self._on_frame, self._on_other)
         for r in self._receivers:
             r.stale(t)
         return ok

@@ -37,6 +37,9 @@ BusFactory = Callable[[list[dict[str, Any]]], can.BusABC]
 """Builds the bus from a list of python-can ``can_filters`` (tests inject fakes)."""
 
 FrameHandler = Callable[[int, bytearray], None]
+OtherHandler = Callable[[int, bytearray, E2EStatus | None], None]
+"""``on_other(id, data, status)``: a frame that failed its E2E check (``status``), or a
+watched frame, which has no check (``status`` None)."""
 
 
 def error_frame(bus_off: bool = False, restarted: bool = False) -> can.Message:
@@ -52,6 +55,9 @@ class CanLink:
     rx: names of the frames consumed (kernel filters are set for exactly these ids).
     tx: names of the frames sent (each gets an :class:`E2ESender` and a preallocated
     ``can.Message`` in :attr:`tx_messages`).
+    watch: names of frames received without an E2E receiver (in the filters too): each
+    one goes to ``drain``'s ``on_other`` (the controller watches its own ids for
+    another sender).
     """
 
     def __init__(
@@ -61,11 +67,15 @@ class CanLink:
         rx: Iterable[str],
         tx: Iterable[str],
         bus_factory: BusFactory | None = None,
+        watch: Iterable[str] = (),
     ) -> None:
         self.cfg = cfg
         self.codec = codec
         self.rx_frames: tuple[FrameCodec, ...] = tuple(codec.frame(n) for n in rx)
         self.tx_frames: tuple[FrameCodec, ...] = tuple(codec.frame(n) for n in tx)
+        self.watch_frames: tuple[FrameCodec, ...] = tuple(codec.frame(n) for n in watch)
+        self.watched = frozenset(f.frame_id for f in self.watch_frames)
+        """Ids received without an E2E check (handed to ``on_other``)."""
         self._factory = bus_factory
         self.bus: can.BusABC | None = None
         self._batching = False
@@ -117,7 +127,7 @@ class CanLink:
                 "can_mask": 0x1FFFFFFF if f.is_extended else 0x7FF,
                 "extended": f.is_extended,
             }
-            for f in self.rx_frames
+            for f in (*self.rx_frames, *self.watch_frames)
         ]
 
     def open(self) -> None:
@@ -145,9 +155,11 @@ class CanLink:
         for r in self.receivers.values():
             r.reset(t)
 
-    def drain(self, t: float, on_frame: FrameHandler) -> bool:
+    def drain(self, t: float, on_frame: FrameHandler, on_other: OtherHandler | None = None) -> bool:
         """Read everything queued, without blocking; ``on_frame(id, data)`` for each frame
-        that passes its E2E check. Returns False if receiving failed. Never raises."""
+        that passes its E2E check, ``on_other(id, data, status)`` (if given) for each
+        one that fails it and for each watched frame (status None). Returns False if
+        receiving failed. Never raises."""
         bus = self.bus
         if bus is None:
             return False
@@ -164,12 +176,19 @@ class CanLink:
             if msg.is_error_frame:
                 self._on_error_frame(msg)
                 continue
-            rx = receivers.get(msg.arbitration_id)
+            arb = msg.arbitration_id
+            rx = receivers.get(arb)
             if rx is None:
-                self.unexpected += 1
+                if arb in self.watched and on_other is not None:
+                    on_other(arb, msg.data, None)
+                else:
+                    self.unexpected += 1
                 continue
-            if rx.check(msg.data, t) is ok_status:
-                on_frame(msg.arbitration_id, msg.data)
+            status = rx.check(msg.data, t)
+            if status is ok_status:
+                on_frame(arb, msg.data)
+            elif on_other is not None:
+                on_other(arb, msg.data, status)
 
     def _on_error_frame(self, msg: can.Message) -> None:
         self.error_frames += 1

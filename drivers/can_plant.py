@@ -14,6 +14,21 @@ Fault injection: :meth:`sender` gives a frame's :class:`drivers.e2e.E2ESender`, 
 :meth:`send_error_frame` puts an error frame on the bus (transports that carry them:
 zenoh, virtual). Dropping a frame is not calling its ``send_*``.
 
+One controller (docs/protocol.md, "One controller"): the heartbeat's ``ctrl_instance``
+names the controller this side obeys (the owner: the first instance heard, or a new one
+once the owner has been silent for :attr:`ControllerWatch.heartbeat_timeout_s`). A
+second instance beside a live owner, or the TORQUE_CMD and heartbeat counters jumping
+back and forth (two senders interleaving: more than
+:attr:`ControllerWatch.counter_error_limit` REPEATED/SEQUENCE errors within
+:attr:`ControllerWatch.counter_error_window_s`), latches
+:attr:`PlantCanInterface.controller_fault`, a sentence naming it. :meth:`obeyed` says
+whether the torque may be applied: no such fault, the owner's heartbeat live and
+RUNNING or QUICKSTOP, and the owner seen in a state that is not active first (after it
+took over and after a fault), as a drive needs its controller to pass through "ready"
+before it enables. The fault clears once there has been no sign of another controller
+for :attr:`ControllerWatch.clear_s` and the owner's live heartbeat says it is not
+active (the operator has reset it).
+
 Recording: :attr:`PlantCanInterface.frame_tap` (:data:`drivers.can_interface.FrameTap`)
 sees every raw frame in and out, injected error frames included, as
 :class:`drivers.can_rig.RigCanInterface`'s does for the daemon.
@@ -23,15 +38,16 @@ Nothing here raises, logs or blocks once active; failures are counted on :attr:`
 
 from __future__ import annotations
 
+import collections
 from dataclasses import dataclass
 
 from roller_rig.drivers.can_interface import CanInterface
 from roller_rig.drivers.can_link import BusFactory
 from roller_rig.drivers.can_rig import RX_FRAMES as RIG_RX_FRAMES
 from roller_rig.drivers.can_rig import TX_FRAMES as RIG_TX_FRAMES
-from roller_rig.drivers.can_rig import WHEELS
+from roller_rig.drivers.can_rig import WHEELS, CtrlState
 from roller_rig.drivers.codec import Codec, FrameCodec, SignalRangeError
-from roller_rig.drivers.e2e import E2ESender
+from roller_rig.drivers.e2e import E2ESender, E2EStatus
 from roller_rig.drivers.interface import LifecycleState, ReturnType
 from roller_rig.drivers.registry import BusConfig
 from roller_rig.rig.signals import LaserMeasurement
@@ -39,6 +55,42 @@ from roller_rig.rig.signals import LaserMeasurement
 # the mirror image of the controller side
 RX_FRAMES = RIG_TX_FRAMES
 TX_FRAMES = RIG_RX_FRAMES
+
+ACTIVE_STATES = frozenset({int(CtrlState.RUNNING), int(CtrlState.QUICKSTOP)})
+"""Heartbeat states in which the controller acts: the converters apply its torque."""
+
+_COUNTER_ERRORS = (E2EStatus.REPEATED, E2EStatus.SEQUENCE)
+_CRC_VALID = (E2EStatus.REPEATED, E2EStatus.SEQUENCE, E2EStatus.SYNC)
+_EPS = 1e-9
+"""Time tolerance [s]: loop times are k * period in floats."""
+
+
+@dataclass(frozen=True, slots=True)
+class ControllerWatch:
+    """How the plant side judges the controller's frames (see the module docstring).
+
+    heartbeat_timeout_s: the controller is live while its newest valid heartbeat is at
+    most this old [s] (> 0); an owner silent for longer may be replaced by another
+    instance. counter_error_limit: REPEATED and SEQUENCE errors of TORQUE_CMD and
+    CTRL_HEARTBEAT together (>= 1) that, within counter_error_window_s [s] (> 0), mean a
+    second sender. clear_s: quiet time before a second-controller fault may clear [s]
+    (> 0).
+    """
+
+    heartbeat_timeout_s: float = 0.05
+    counter_error_limit: int = 10
+    counter_error_window_s: float = 0.1
+    clear_s: float = 1.0
+
+    def __post_init__(self) -> None:
+        for name in ("heartbeat_timeout_s", "counter_error_window_s", "clear_s"):
+            v = getattr(self, name)
+            if not v > 0.0:
+                raise ValueError(f"ControllerWatch.{name} must be > 0 s, got {v!r}")
+        if self.counter_error_limit < 1:
+            raise ValueError(
+                f"ControllerWatch.counter_error_limit must be >= 1, got {self.counter_error_limit}"
+            )
 
 
 @dataclass(frozen=True, slots=True)
@@ -77,18 +129,30 @@ def _clamp(frame: FrameCodec, values: list[float]) -> None:
 class PlantCanInterface(CanInterface[PlantOutputs]):
     """Plant side of the rig's bus. See the module docstring for the calling pattern.
 
-    cfg, codec, bus_factory: as for :class:`drivers.can_interface.CanInterface`.
+    cfg, codec, bus_factory: as for :class:`drivers.can_interface.CanInterface`;
+    watch: how the controller is judged (default :class:`ControllerWatch`).
     """
 
     def __init__(
-        self, cfg: BusConfig, codec: Codec | None = None, bus_factory: BusFactory | None = None
+        self,
+        cfg: BusConfig,
+        codec: Codec | None = None,
+        bus_factory: BusFactory | None = None,
+        watch: ControllerWatch | None = None,
     ) -> None:
         super().__init__(cfg, codec, RX_FRAMES, TX_FRAMES, bus_factory)
+        self.watch = watch if watch is not None else ControllerWatch()
+        self._hb_timeout = self.watch.heartbeat_timeout_s + _EPS
+        self._cerr: collections.deque[float] = collections.deque(
+            maxlen=self.watch.counter_error_limit
+        )
+        self._on_other = self._on_rejected
         c = self.codec
         self._torque_codec = c.frame("TORQUE_CMD")
         self._hb_codec = c.frame("CTRL_HEARTBEAT")
         self._id_torque = self._torque_codec.frame_id
         self._id_hb = self._hb_codec.frame_id
+        self._i_instance = self._hb_codec.index("ctrl_instance")
         self._periods = {f.name: (f.cycle_time or 0.0) for f in self.link.tx_frames}
         self._next: dict[str, float] = dict.fromkeys(self._periods, 0.0)
         self._buf: dict[str, list[float]] = {
@@ -110,6 +174,25 @@ class PlantCanInterface(CanInterface[PlantOutputs]):
         """Loop time of the newest valid controller heartbeat [s]."""
         self.torque_frames = 0
         """Valid torque frames received since activation."""
+        self.ctrl_instance = -1
+        """Instance id of the controller obeyed (the owner; -1: none yet)."""
+        self._owner_seen_t = -float("inf")
+        self.armed = False
+        """The owner has been seen in a state that is not active since it took over or
+        since the last fault cleared (needed before its torque is applied)."""
+        self.controller_fault = ""
+        """Why the controller is not obeyed: a second controller ("" when none)."""
+        self.controller_faults = 0
+        """Second-controller faults latched since activation."""
+        self.other_instance = -1
+        """Instance id of the newest heartbeat beside the owner's (-1: none)."""
+        self.counter_errors = 0
+        """REPEATED and SEQUENCE errors of the controller's frames since activation."""
+        self.takeovers = 0
+        """Times a new instance became the owner (the first one included)."""
+        self._evidence_t = -float("inf")
+        self._by_instance = False
+        self._cerr.clear()
         for name in self._next:
             self._next[name] = t
 
@@ -129,16 +212,91 @@ class PlantCanInterface(CanInterface[PlantOutputs]):
             self.torque_t = self._t
             self.torque_frames += 1
         elif frame_id == self._id_hb:
-            _, _, state, overruns = self._hb_codec.decode(data)
-            self.ctrl_state = int(state)
+            _, _, state, overruns, instance = self._hb_codec.decode(data)
+            if not self._instance_seen(int(instance)):
+                return
+            st = int(state)
+            self.ctrl_state = st
             self.ctrl_overruns = int(overruns)
             self.heartbeat_t = self._t
+            if st not in ACTIVE_STATES and not self.controller_fault:
+                self.armed = True
+
+    def _on_rejected(self, frame_id: int, data: bytearray, status: E2EStatus | None) -> None:
+        """A controller frame that failed its E2E check: counter errors count towards
+        the interleave check; a heartbeat with a valid CRC still names its instance."""
+        if status in _COUNTER_ERRORS:
+            self._counter_error(frame_id)
+        if frame_id == self._id_hb and status in _CRC_VALID:
+            self._instance_seen(int(self._hb_codec.decode(data)[self._i_instance]))
+
+    def _instance_seen(self, instance: int) -> bool:
+        """Judge a heartbeat's instance id; True if it is the owner's (now)."""
+        t = self._t
+        own = self.ctrl_instance
+        if instance == own:
+            self._owner_seen_t = t
+            return True
+        if own < 0 or t - self._owner_seen_t > self._hb_timeout:
+            self.ctrl_instance = instance  # the owner is gone: a new controller
+            self._owner_seen_t = t
+            self.ctrl_state = -1
+            self.heartbeat_t = None
+            self.armed = False
+            self.takeovers += 1
+            return True
+        self.other_instance = instance
+        self._second(
+            f"second controller on the bus: instance 0x{instance:08X} beside 0x{own:08X}", True
+        )
+        return False
+
+    def _counter_error(self, frame_id: int) -> None:
+        self.counter_errors += 1
+        t = self._t
+        q = self._cerr
+        q.append(t)
+        if len(q) == q.maxlen and t - q[0] <= self.watch.counter_error_window_s + _EPS:
+            self._second(
+                f"second controller on the bus: {len(q)} counter errors of TORQUE_CMD and "
+                f"CTRL_HEARTBEAT in {(t - q[0]) * 1e3:.0f} ms (the alive counters jump back "
+                f"and forth: two senders interleave; obeyed instance 0x{self.ctrl_instance:08X})"
+                if self.ctrl_instance >= 0
+                else f"second controller on the bus: {len(q)} counter errors of TORQUE_CMD "
+                f"and CTRL_HEARTBEAT in {(t - q[0]) * 1e3:.0f} ms (two senders interleave)",
+                False,
+            )
+
+    def _second(self, text: str, by_instance: bool) -> None:
+        """Latch a second-controller fault (an instance id replaces a counter text)."""
+        self._evidence_t = self._t
+        self.armed = False
+        if not self.controller_fault:
+            self.controller_fault = text
+            self.controller_faults += 1
+            self._by_instance = by_instance
+        elif by_instance and not self._by_instance:
+            self.controller_fault = text
+            self._by_instance = True
+
+    def _check_clear(self, t: float) -> None:
+        if (
+            self.controller_fault
+            and t - self._evidence_t > self.watch.clear_s
+            and self.heartbeat_live(t)
+            and self.ctrl_state not in ACTIVE_STATES
+        ):
+            self.controller_fault = ""
+            self.armed = True
+            self._cerr.clear()
 
     def read(self, t: float, dt: float) -> ReturnType:
         """Take in torque frames and heartbeats at loop time ``t`` [s]."""
         if self._lifecycle is not LifecycleState.ACTIVE:
             return ReturnType.ERROR
-        return ReturnType.OK if self._drain(t) else ReturnType.ERROR
+        ok = self._drain(t)
+        self._check_clear(t)
+        return ReturnType.OK if ok else ReturnType.ERROR
 
     poll = read
 
@@ -149,6 +307,21 @@ class PlantCanInterface(CanInterface[PlantOutputs]):
     def heartbeat_age(self, t: float) -> float:
         """Seconds since the newest valid controller heartbeat (inf if none yet)."""
         return float("inf") if self.heartbeat_t is None else t - self.heartbeat_t
+
+    def heartbeat_live(self, t: float) -> bool:
+        """The owner's newest valid heartbeat is at most ``heartbeat_timeout_s`` old."""
+        hb = self.heartbeat_t
+        return hb is not None and t - hb <= self._hb_timeout
+
+    def obeyed(self, t: float) -> bool:
+        """The controller's torque may be applied at loop time ``t`` [s]: no
+        second-controller fault, armed, its heartbeat live and RUNNING or QUICKSTOP."""
+        return (
+            not self.controller_fault
+            and self.armed
+            and self.ctrl_state in ACTIVE_STATES
+            and self.heartbeat_live(t)
+        )
 
     # -- transmit ------------------------------------------------------------------------
 

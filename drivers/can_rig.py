@@ -9,17 +9,26 @@ used. ``read``/``write`` never raise, log or block; problems are counted and sho
 Torques: the right wheel of bridge i gets +tau_i, the left wheel -tau_i (paper, sec. 2).
 Commands beyond the DBC range (+-20 N m) are clamped and counted; a NaN command sends
 zero torque and ``write`` returns ERROR.
+
+One controller: the heartbeat carries :attr:`RigCanInterface.instance`, a random id
+drawn when the interface is built (one per process). The interface also receives its
+own two ids, TORQUE_CMD and CTRL_HEARTBEAT: a bus never hands a sender its own frames,
+so each one that arrives is another controller's. They are counted
+(:attr:`RigCanInterface.foreign_frames`), a heartbeat's instance id is kept when its CRC
+is valid (:attr:`RigCanInterface.foreign_instance`), and nothing else is done with
+them: the safety logic decides (rig/daemon/health.py, docs/safety.md).
 """
 
 from __future__ import annotations
 
+import secrets
 from dataclasses import dataclass
 from enum import IntEnum
 
 from roller_rig.drivers.can_interface import CanInterface
 from roller_rig.drivers.can_link import BusFactory
 from roller_rig.drivers.codec import Codec, SignalRangeError
-from roller_rig.drivers.e2e import E2ECounts
+from roller_rig.drivers.e2e import E2ECounts, E2EStatus, profile2_crc
 from roller_rig.drivers.interface import LifecycleState, ReturnType
 from roller_rig.drivers.registry import BusConfig
 from roller_rig.rig.signals import LaserMeasurement, TorqueCommand
@@ -38,6 +47,14 @@ RX_FRAMES = (
     "PLANT_STATUS",
 )
 TX_FRAMES = ("TORQUE_CMD", "CTRL_HEARTBEAT")
+
+INSTANCE_MAX = 0xFFFFFFFF
+"""Largest controller instance id (CTRL_HEARTBEAT.ctrl_instance, 32 bits; 0 unused)."""
+
+
+def new_instance() -> int:
+    """A random controller instance id, 1..:data:`INSTANCE_MAX`."""
+    return 1 + secrets.randbelow(INSTANCE_MAX)
 
 
 class CtrlState(IntEnum):
@@ -122,6 +139,10 @@ class RigHealth:
     MOTOR_xx frames [s]; plant_state / plant_overruns / fault_injection_active: the
     PLANT_STATUS content (-1 / 0 / False before the first one). converter_state: per
     wheel (-1 before the first frame).
+    instance: this controller's instance id; foreign_frames: TORQUE_CMD and
+    CTRL_HEARTBEAT frames received since activation, i.e. sent by another controller;
+    foreign_instance: the instance id of the newest of them that was a heartbeat with a
+    valid CRC (-1: none).
     """
 
     t: float
@@ -145,6 +166,9 @@ class RigHealth:
     plant_overruns: int
     fault_injection_active: bool
     converter_state: tuple[int, int, int, int]
+    instance: int = 0
+    foreign_frames: int = 0
+    foreign_instance: int = -1
 
 
 _LASER_OK = float(LaserState.OK)
@@ -158,12 +182,23 @@ class RigCanInterface(CanInterface[TorqueCommand]):
     ``cfg.dbc_path``); bus_factory: builds the bus from the receive filters instead of
     :func:`drivers.registry.open_bus` (tests). :attr:`frame_tap` (see
     :class:`drivers.can_interface.CanInterface`) sees every raw frame in and out.
+    instance: the heartbeat's controller instance id, 1..:data:`INSTANCE_MAX` (default:
+    :func:`new_instance`).
     """
 
     def __init__(
-        self, cfg: BusConfig, codec: Codec | None = None, bus_factory: BusFactory | None = None
+        self,
+        cfg: BusConfig,
+        codec: Codec | None = None,
+        bus_factory: BusFactory | None = None,
+        instance: int | None = None,
     ) -> None:
-        super().__init__(cfg, codec, RX_FRAMES, TX_FRAMES, bus_factory)
+        super().__init__(cfg, codec, RX_FRAMES, TX_FRAMES, bus_factory, watch=TX_FRAMES)
+        if instance is not None and not 1 <= instance <= INSTANCE_MAX:
+            raise ValueError(f"controller instance must be in 1..{INSTANCE_MAX}, got {instance}")
+        self.instance = instance if instance is not None else new_instance()
+        """This controller's instance id (sent in every heartbeat)."""
+        self._on_other = self._on_foreign
         c = self.codec
         self._id_laser_f = c.frame("LASER_F").frame_id
         self._id_laser_r = c.frame("LASER_R").frame_id
@@ -188,7 +223,11 @@ class RigCanInterface(CanInterface[TorqueCommand]):
         """CTRL_HEARTBEAT period [s] (DBC GenMsgCycleTime)."""
         self._motor_receivers = tuple(self.link.receivers[fid] for fid in self._id_motor)
         self._tau_values = [0.0, 0.0, 0.0, 0.0]
-        self._hb_values = [0.0, 0.0]
+        self._hb_values = [0.0, 0.0, float(self.instance)]
+        self._hb_codec = c.frame("CTRL_HEARTBEAT")
+        self._id_hb = self._hb_codec.frame_id
+        self._hb_ids = self._hb_codec.data_ids or ()
+        self._i_instance = self._hb_codec.index("ctrl_instance")
         self.ctrl_state = CtrlState.DISABLED
         """The controller state sent in the heartbeat; set by the safety logic."""
         self.ctrl_overruns = 0
@@ -217,6 +256,10 @@ class RigCanInterface(CanInterface[TorqueCommand]):
         """Loop time of the last valid PLANT_STATUS [s]."""
         self.cmd_clamped = 0
         self.cmd_invalid = 0
+        self.foreign_frames = 0
+        """TORQUE_CMD and CTRL_HEARTBEAT frames received: another controller's."""
+        self.foreign_instance = -1
+        """Instance id of the newest foreign heartbeat with a valid CRC (-1: none)."""
         self._next_hb = t
         self._new_laser = False
 
@@ -261,6 +304,17 @@ class RigCanInterface(CanInterface[TorqueCommand]):
             self.plant_overruns = int(overruns)
             self.fault_injection_active = fault != 0.0
             self.plant_t = self._t
+
+    def _on_foreign(self, frame_id: int, data: bytearray, status: E2EStatus | None) -> None:
+        if status is not None:  # one of the rig's frames that failed its check: counted
+            return
+        self.foreign_frames += 1
+        if (
+            frame_id == self._id_hb
+            and len(data) == self._hb_codec.length
+            and profile2_crc(data, self._hb_ids) == data[0]
+        ):
+            self.foreign_instance = int(self._hb_codec.decode(data)[self._i_instance])
 
     def read(self, t: float, dt: float) -> ReturnType:
         """Drain the bus at loop time ``t`` [s]; update :attr:`laser` and the status.
@@ -384,4 +438,7 @@ class RigCanInterface(CanInterface[TorqueCommand]):
             plant_overruns=self.plant_overruns,
             fault_injection_active=self.fault_injection_active,
             converter_state=(cs[0], cs[1], cs[2], cs[3]),
+            instance=self.instance,
+            foreign_frames=self.foreign_frames,
+            foreign_instance=self.foreign_instance,
         )

@@ -70,15 +70,15 @@ def test_load_of_known_set() -> None:
 def test_default_protocol_meets_the_50_percent_budget() -> None:
     load = bus_load(specs_from_codec(Codec.from_file().frames), bitrate=1_000_000)
     # 1 ms: torque (8 B, 135 bit) + 2 lasers (6 B, 115 bit) = 365 bit = 36.5 %;
-    # 10 ms: 4 motors (115) + roller (95) + ctrl (95) + plant (105) = 755 bit = 7.55 %
-    assert load.total == pytest.approx(0.4405)
+    # 10 ms: 4 motors (115) + roller (95) + ctrl (8 B, 135) + plant (105) = 795 bit = 7.95 %
+    assert load.total == pytest.approx(0.4445)
     assert load.total <= 0.5
 
 
 def test_cli_prints_total_and_checks_limit(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["busload"]) == 0
     out = capsys.readouterr().out
-    assert "total load: 44.05 %" in out
+    assert "total load: 44.45 %" in out
     assert main(["busload", "--bitrate", "500000"]) == 1
     assert main(["busload", "--fd", "--data-bitrate", "5000000"]) == 0
     assert "CAN FD" in capsys.readouterr().out

@@ -18,6 +18,7 @@ from roller_rig.drivers.can_link import CAN_ERR_BUSOFF, error_frame
 from roller_rig.drivers.can_plant import PlantCanInterface, PlantOutputs
 from roller_rig.drivers.can_rig import (
     RX_FRAMES,
+    TX_FRAMES,
     WHEELS,
     ConverterState,
     CtrlState,
@@ -255,9 +256,10 @@ def test_full_transmit_queue_is_counted_not_raised() -> None:
         assert rig.write(DT, DT, TorqueCommand(1.0, 1.0)) is ReturnType.ERROR
         h = rig.health(DT)
         assert h.tx_drops == 3 and h.tx_errors == 0  # 2 torque frames + 1 heartbeat
-        # kernel filters for exactly the consumed frames
+        # kernel filters for exactly the consumed frames and the controller's own two
+        # (watched for a second controller)
         ids = sorted(f["can_id"] for f in buses[0].applied or [])
-        assert ids == sorted(CODEC.frame(n).frame_id for n in RX_FRAMES)
+        assert ids == sorted(CODEC.frame(n).frame_id for n in (*RX_FRAMES, *TX_FRAMES))
         assert all(f["can_mask"] == 0x7FF for f in buses[0].applied or [])
     finally:
         rig.cleanup()

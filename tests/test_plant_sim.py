@@ -24,6 +24,7 @@ import pytest
 
 from roller_rig.drivers.can_rig import (
     ConverterState,
+    CtrlState,
     LaserState,
     PlantState,
     RigCanInterface,
@@ -91,6 +92,9 @@ class Rig:
         self.raw = can.Bus(interface="virtual", channel=ch, receive_own_messages=False)
         self.raw_frames: list[tuple[int, can.Message]] = []
         self.k = 0
+        self.hb_state: CtrlState | None = None
+        """The heartbeat state to send instead of READY-then-RUNNING (None)."""
+        self.first_cmd_k: int | None = None
         self.sim.open()
         self.ctrl.configure()
         self.ctrl.activate(0.0)
@@ -101,10 +105,25 @@ class Rig:
         self.raw.shutdown()
 
     def step(self, n: int = 1, command: TorqueCommand | None = None) -> None:
-        """n plant cycles; the controller sends ``command`` first (none if None)."""
+        """n plant cycles; the controller sends ``command`` first (none if None).
+
+        The controller's heartbeat (sent with the first command, then every 10 ms) says
+        READY for the first three (the plant's E2E check uses the second, or the third
+        when the first came after its timeout; the converters obey a controller only
+        after they have seen it not active), then RUNNING
+        (:attr:`hb_state` if set): the torque is applied from the :data:`ARM`-th
+        cycle with a command on."""
         for _ in range(n):
             t = self.k * DT
             if command is not None:
+                if self.hb_state is not None:
+                    self.ctrl.set_heartbeat(self.hb_state, 0)
+                else:
+                    if self.first_cmd_k is None:
+                        self.first_cmd_k = self.k
+                    since = (self.k - self.first_cmd_k) * DT
+                    ready = since < 3 * self.ctrl.heartbeat_period - DT / 2
+                    self.ctrl.set_heartbeat(CtrlState.READY if ready else CtrlState.RUNNING, 0)
                 self.ctrl.write(t, DT, command)
             self.sim.read(t, DT)
             self.sim.update(t, DT)
@@ -204,9 +223,30 @@ def _raw_torque(r: Rig, sender: E2ESender, values: list[float]) -> None:
     r.raw.send(can.Message(arbitration_id=f.frame_id, data=buf, is_extended_id=False))
 
 
+def _raw_heartbeat(r: Rig, sender: E2ESender, state: CtrlState, instance: int = 0x1234) -> None:
+    f = CODEC.frame("CTRL_HEARTBEAT")
+    buf = bytearray(f.length)
+    sender.encode_into(buf, [float(state), 0.0, float(instance)])
+    r.raw.send(can.Message(arbitration_id=f.frame_id, data=buf, is_extended_id=False))
+
+
+def _arm_raw(r: Rig, sender: E2ESender, instance: int = 0x1234) -> None:
+    """Raw heartbeats READY, READY, READY, RUNNING, one per cycle: the plant obeys the
+    raw sender (its first heartbeat only synchronises the E2E check)."""
+    for st in (CtrlState.READY, CtrlState.READY, CtrlState.READY, CtrlState.RUNNING):
+        _raw_heartbeat(r, sender, st, instance)
+        r.step()
+
+
+ARM = 31
+"""Cycles of Rig.step with a command until the plant obeys (heartbeats at 0, 10, 20,
+30 ms: READY (synchronises), READY (arms), READY, RUNNING)."""
+
+
 def test_asymmetric_commands_apply_what_each_motor_got() -> None:
     r = _make(*QUIET)
     try:
+        _arm_raw(r, E2ESender(CODEC.frame("CTRL_HEARTBEAT")))
         sender = E2ESender(CODEC.frame("TORQUE_CMD"))
         for _ in range(5):
             _raw_torque(r, sender, [2.0, -1.0, 0.5, -0.5])
@@ -224,7 +264,7 @@ def test_asymmetric_commands_apply_what_each_motor_got() -> None:
 def test_converter_lag_and_rate_limit() -> None:
     r = _make(*QUIET, "plant_sim.converter.lag_s=0.005")
     try:
-        r.step(2, TorqueCommand(0.0, 0.0))
+        r.step(ARM, TorqueCommand(0.0, 0.0))
         r.step(5, TorqueCommand(2.0, 0.0))
         # first-order lag: 1 - exp(-5 ms / 5 ms) of the step after 5 periods
         assert r.sim.tau_act[0] == pytest.approx(2.0 * (1.0 - math.exp(-1.0)), rel=1e-9)
@@ -232,7 +272,7 @@ def test_converter_lag_and_rate_limit() -> None:
         r.close()
     r = _make(*QUIET, "plant_sim.converter.rate_limit=500.0")
     try:
-        r.step(2, TorqueCommand(0.0, 0.0))
+        r.step(ARM, TorqueCommand(0.0, 0.0))
         r.step(3, TorqueCommand(5.0, 0.0))
         assert r.sim.tau_act[0] == pytest.approx(1.5)  # 0.5 N m per 1 ms
         assert r.sim.tau_act[1] == pytest.approx(-1.5)
@@ -707,15 +747,18 @@ def test_logged_state_follows_the_model_under_a_torque_step(tmp_path: Path) -> N
     st = logread.load_topic(path, "/plant/state")
     assert (tq["t_ns"] == np.arange(450) * 1_000_000).all()
     assert (st["t_ns"] == tq["t_ns"]).all()
-    # the converters: nothing before the first valid torque frame (the first frame at
-    # cycle 50 only synchronises the E2E counter), then what each motor got
-    assert not tq["fresh"][:51].any() and tq["fresh"][51:].all()
-    assert (tq["conv_state"][:51] == ConverterState.READY).all()
-    assert (tq["conv_state"][51:] == ConverterState.ENABLED).all()
+    # the converters: the newest valid torque frame from cycle 51 on (the first frame,
+    # at cycle 50, only synchronises the E2E counter), applied once the heartbeat says
+    # RUNNING (cycle 50 + ARM - 1: three READY heartbeats first; the first two only
+    # synchronise, as the plant's E2E timeout passed before them), then what each motor got
+    on = 50 + ARM - 1
+    assert not tq["fresh"][:on].any() and tq["fresh"][on:].all()
+    assert (tq["conv_state"][:on] == ConverterState.READY).all()
+    assert (tq["conv_state"][on:] == ConverterState.ENABLED).all()
     assert tq["cmd_fr"][51:] == pytest.approx(0.3) and tq["cmd_fl"][51:] == pytest.approx(-0.3)
     assert tq["cmd_rr"][51:] == pytest.approx(-0.2) and tq["cmd_rl"][51:] == pytest.approx(0.2)
-    assert (tq["tau_f"][:51] == 0.0).all() and tq["tau_f"][51:] == pytest.approx(0.3)
-    assert tq["tau_r"][51:] == pytest.approx(-0.2)
+    assert (tq["tau_f"][:on] == 0.0).all() and tq["tau_f"][on:] == pytest.approx(0.3)
+    assert tq["tau_r"][on:] == pytest.approx(-0.2)
     assert (tq["tau_f"] == 0.5 * (tq["tau_fr"] - tq["tau_fl"])).all()
     # the logged state is the model driven by the logged torques, step by step
     p = r.sim.params
@@ -729,7 +772,7 @@ def test_logged_state_follows_the_model_under_a_torque_step(tmp_path: Path) -> N
     assert st["t_sim"] == pytest.approx((np.arange(450) + 1) * DT)
     assert (st["v_R"] == 2.0).all()
     # and it moved: a positive tau_f pushes y_f one way, the opposite tau_r y_r the other
-    assert (st["y_f"][:51] == 0.0).all()
+    assert (st["y_f"][:on] == 0.0).all()
     assert abs(st["y_f"][-1]) > 1e-5 and np.sign(st["y_f"][-1]) != np.sign(st["y_r"][-1])
     # without noise and latency the lasers show the state, quantised to the DBC step
     la = logread.load_topic(path, "/plant/laser")
@@ -949,7 +992,7 @@ def test_rig_plant_runs_a_scenario_and_reports(
     )
     out = capsys.readouterr().out
     assert status == 0
-    assert "3 scheduled fault(s), no command session" in out
+    assert "3 scheduled fault(s), fault port off" in out
     assert "plant: stopped after" in out and "simulated 0." in out
     # recording on by default, the file named at the start and in the summary
     (path,) = tmp_path.glob("*-plant.mcap")

@@ -66,7 +66,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _report(sim: Any, last: dict[str, int], quiet: bool) -> None:
-    """Print new fault events, refused commands, lost real time and loop warnings."""
+    """Print new fault events, the plant's own faults (second controller, diverged
+    model; also with --quiet), refused commands, lost real time and loop warnings."""
     from roller_rig.rig.runtime.stats import check_warnings
 
     events = list(sim.events)
@@ -75,6 +76,11 @@ def _report(sim: Any, last: dict[str, int], quiet: bool) -> None:
         if not quiet:
             print(f"plant: t={t:.3f} s fault {text}", flush=True)
     last["events"] = n_ev
+    alarms = list(sim.alarms)
+    n_al = sim.n_alarms
+    for text in alarms[len(alarms) - min(len(alarms), n_al - last["alarms"]) :]:
+        print(f"warning: plant: {text}", file=sys.stderr, flush=True)
+    last["alarms"] = n_al
     errors = list(sim.command_errors)
     n_err = sim.n_command_errors
     for text in errors[len(errors) - min(len(errors), n_err - last["errors"]) :]:
@@ -135,7 +141,7 @@ def run(args: argparse.Namespace) -> int:
             cmd = (
                 f"commands on {fault_key(bus.channel)} via {list(setup.sim.command.zenoh.listen)}"
                 if setup.sim.command.enabled
-                else "no command session"
+                else "fault port off"
             )
             speed = (
                 f"{sim.levels[0]:g}"
@@ -160,7 +166,7 @@ def run(args: argparse.Namespace) -> int:
         elif not args.quiet:
             print("plant: recording off", flush=True)
         thread.start()
-        last = {"events": 0, "errors": 0, "lost": 0, "rec_failed": 0}
+        last = {"events": 0, "errors": 0, "alarms": 0, "lost": 0, "rec_failed": 0}
         shown_rt = False
         raiser = ThreadRaiser(setup.loop)
         helper = set_helper_rt(setup.loop, "main thread")

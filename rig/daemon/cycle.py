@@ -44,7 +44,7 @@ from roller_rig.rig.daemon.channels import (
     Transitions,
 )
 from roller_rig.rig.daemon.config import RigConfig
-from roller_rig.rig.daemon.health import converter_fault, heartbeat_state
+from roller_rig.rig.daemon.health import ForeignFrames, converter_fault, heartbeat_state
 from roller_rig.rig.daemon.safety import (
     RecentCount,
     Request,
@@ -134,6 +134,8 @@ class DaemonCycle:
         self.health_every = cfg.daemon.health_decimation
         self.timing_every = cfg.daemon.timing_decimation
         self.recent = RecentCount(cfg.safety.e2e_window_cycles)
+        self.foreign = ForeignFrames(cfg.safety.e2e_window_cycles)
+        """Another controller's frames in the window (the second-controller watchdog)."""
         iface = self.iface
         codec = iface.codec
         rx = iface.link.receivers
@@ -277,6 +279,9 @@ class DaemonCycle:
             stats.window_overruns,
             self.frozen_f,
             self.frozen_r,
+            self.foreign.update(iface.foreign_frames),
+            iface.foreign_instance,
+            iface.instance,
         )
 
         # 3. Safety, then the controller (enabled and limit from the safety output).

@@ -7,9 +7,13 @@ cycle, in both directions:
 * :func:`converter_fault`: the converters' :class:`drivers.can_rig.ConverterState`
   values to the safety input ``SafetyInputs.converter_fault``;
 * :func:`heartbeat_state`: the safety machine's :class:`rig.daemon.safety.State` to the
-  :class:`drivers.can_rig.CtrlState` the controller heartbeat carries.
+  :class:`drivers.can_rig.CtrlState` the controller heartbeat carries;
+* :class:`ForeignFrames`: the driver's running count of another controller's frames
+  (``RigCanInterface.foreign_frames``) to the safety input
+  ``SafetyInputs.foreign_controller_frames``, the count within a window of cycles (so
+  the fault persists, and a reset is refused, while the other controller sends).
 
-Both are plain lookups, cheap enough for the hot path.
+All are plain lookups or O(1) updates, cheap enough for the hot path.
 """
 
 from __future__ import annotations
@@ -18,7 +22,7 @@ from collections.abc import Sequence
 from types import MappingProxyType
 
 from roller_rig.drivers.can_rig import ConverterState, CtrlState
-from roller_rig.rig.daemon.safety import State
+from roller_rig.rig.daemon.safety import RecentCount, State
 
 _CONVERTER_FAULT = int(ConverterState.FAULT)
 
@@ -49,3 +53,17 @@ def converter_fault(conv_state: Sequence[int]) -> bool:
 def heartbeat_state(state: State) -> CtrlState:
     """The heartbeat's controller state for the safety machine's ``state``."""
     return HEARTBEAT_STATE[state]
+
+
+class ForeignFrames:
+    """Another controller's frames in the last ``window`` cycles, from the driver's
+    running total (``RigCanInterface.foreign_frames``, reset at activation)."""
+
+    __slots__ = ("_recent",)
+
+    def __init__(self, window: int) -> None:
+        self._recent = RecentCount(window)
+
+    def update(self, total: int) -> int:
+        """Take this cycle's running total; return the frames within the window."""
+        return self._recent.update(total)

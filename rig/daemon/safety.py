@@ -124,6 +124,10 @@ class SafetyInputs:
     laser_frozen_f, laser_frozen_r: consecutive valid laser frames of each bridge whose
         y and psi repeated the previous frame's exactly, counted while the controller
         acts (0 otherwise) [frames].
+    foreign_controller_frames: controller frames (TORQUE_CMD, CTRL_HEARTBEAT) another
+        controller sent, within the last ``e2e_window_cycles`` cycles [frames].
+    foreign_instance: that controller's instance id, when one of its heartbeats was
+        readable (-1: unknown); own_instance: this controller's.
     """
 
     laser_age_f: int
@@ -140,6 +144,9 @@ class SafetyInputs:
     loop_overruns: int
     laser_frozen_f: int = 0
     laser_frozen_r: int = 0
+    foreign_controller_frames: int = 0
+    foreign_instance: int = -1
+    own_instance: int = 0
 
 
 @dataclass(frozen=True, slots=True)
@@ -293,6 +300,8 @@ class SafetyMachine:
         The range condition counts when ``range_count >= range_cycles``.
         """
         c = self.config
+        if inputs.foreign_controller_frames > 0:
+            return self._second_controller_text(inputs)
         if inputs.bus_off:
             return "CAN bus-off"
         if inputs.laser_age_f >= c.laser_timeout_cycles:
@@ -338,6 +347,20 @@ class SafetyMachine:
         if range_count >= range_cycles:
             return self._range_text(inputs, range_count)
         return None
+
+    def _second_controller_text(self, i: SafetyInputs) -> str:
+        n = i.foreign_controller_frames
+        w = self.config.e2e_window_cycles
+        if i.foreign_instance >= 0:
+            return (
+                f"second controller on the bus: instance 0x{i.foreign_instance:08X} beside "
+                f"0x{i.own_instance:08X} ({n} of its frames in the last {w} cycles)"
+            )
+        return (
+            f"second controller on the bus: {n} TORQUE_CMD/CTRL_HEARTBEAT frame(s) that "
+            f"this controller (instance 0x{i.own_instance:08X}) did not send, in the last "
+            f"{w} cycles"
+        )
 
     def _out_of_range(self, i: SafetyInputs) -> bool:
         y = self.config.y_limit_m

@@ -75,7 +75,12 @@ class Torque(RecordChannel):
         *(Field(f"tau_{w}", unit="N m", description="converter output") for w in WHEELS),
         Field("tau_f", unit="N m", description="into the model: (tau_fr - tau_fl) / 2"),
         Field("tau_r", unit="N m", description="into the model: (tau_rr - tau_rl) / 2"),
-        Field("fresh", "boolean", description="a torque frame within cmd_timeout_s"),
+        Field(
+            "fresh",
+            "boolean",
+            description="applied: a torque frame within cmd_timeout_s from the obeyed "
+            "controller, its heartbeat live and active",
+        ),
         Field("conv_state", "integer", description="ConverterState of all four"),
     )
 
@@ -176,7 +181,8 @@ class Timing(RecordChannel):
 
 
 class Faults(FaultChannel):
-    """Faults applied and ended, and refused fault commands."""
+    """Faults applied and ended, refused fault commands, and the plant's own faults
+    (a second controller on the bus, a diverging model state) and their ends."""
 
     topic = "/plant/faults"
 

@@ -54,7 +54,12 @@ import numpy as np
 from numpy.typing import NDArray
 
 from roller_rig.drivers.can_link import BusFactory, error_frame
-from roller_rig.drivers.can_plant import TX_FRAMES, PlantCanInterface
+from roller_rig.drivers.can_plant import (
+    ACTIVE_STATES,
+    TX_FRAMES,
+    ControllerWatch,
+    PlantCanInterface,
+)
 from roller_rig.drivers.can_rig import ConverterState, LaserState, PlantState, RollerState
 from roller_rig.drivers.codec import Codec
 from roller_rig.drivers.registry import DEFAULT_BUS_TOML, BusConfig, bus_config_from_table
@@ -125,12 +130,33 @@ class ConverterConfig:
     rate_limit: largest torque slew rate [N m/s] (0 = none).
     asymmetry_tol: the right and left commands of a bridge count as asymmetric when
     |tau_ir + tau_il| exceeds this [N m].
+    heartbeat_timeout_s: the converters obey the controller while its newest valid
+    CTRL_HEARTBEAT is at most this old and says RUNNING or QUICKSTOP [s]; otherwise
+    their torque is zero at once.
+    counter_error_limit, counter_error_window_s: this many REPEATED/SEQUENCE errors of
+    TORQUE_CMD and CTRL_HEARTBEAT within the window [s] mean two interleaved senders: a
+    second controller (FAULT).
+    second_controller_clear_s: that fault clears after this long without a sign of a
+    second controller, once the controller's heartbeat says it is not active [s].
     """
 
     cmd_timeout_s: float = bounded(gt=0.0, le=10.0, unit="s", default=0.02)
     lag_s: float = bounded(ge=0.0, le=10.0, unit="s", default=0.0)
     rate_limit: float = bounded(ge=0.0, le=1e6, unit="N m/s", default=0.0)
     asymmetry_tol: float = bounded(ge=0.0, le=40.0, unit="N m", default=0.015)
+    heartbeat_timeout_s: float = bounded(gt=0.0, le=10.0, unit="s", default=0.05)
+    counter_error_limit: int = bounded(ge=1, le=10_000, default=10)
+    counter_error_window_s: float = bounded(gt=0.0, le=10.0, unit="s", default=0.1)
+    second_controller_clear_s: float = bounded(gt=0.0, le=3600.0, unit="s", default=1.0)
+
+    def watch(self) -> ControllerWatch:
+        """The driver's view of these limits (:class:`drivers.can_plant.ControllerWatch`)."""
+        return ControllerWatch(
+            heartbeat_timeout_s=self.heartbeat_timeout_s,
+            counter_error_limit=self.counter_error_limit,
+            counter_error_window_s=self.counter_error_window_s,
+            clear_s=self.second_controller_clear_s,
+        )
 
 
 @dataclass(frozen=True, slots=True)
@@ -180,12 +206,14 @@ class RollerConfig:
 class CommandConfig:
     """The zenoh session on which the plant takes fault commands and answers status.
 
-    enabled: open it. zenoh: the session (a commander connects to its listen endpoint).
+    enabled: open it (off by default: whoever reaches the port can drop and forge the
+    plant's frames; tests and fault campaigns turn it on). zenoh: the session (a
+    commander connects to its listen endpoint).
     Keys: rig/plant/<channel>/fault (put or get with a JSON fault), rig/plant/<channel>/
     status (get: JSON status).
     """
 
-    enabled: bool = bounded(default=True)
+    enabled: bool = bounded(default=False)
     zenoh: ZenohSessionConfig = dataclasses.field(
         default_factory=lambda: ZenohSessionConfig(listen=("tcp/127.0.0.1:7461",))
     )
@@ -198,13 +226,18 @@ class PlantSimConfig:
     plant: the plant parameter file, relative to the folder of the plant-sim.toml that
     names it unless absolute (:func:`load_setup` makes it absolute; a PlantSimConfig
     built in code: the package's config/).
-    n_sub: integrator sub-steps per period. degraded_hold_s: PLANT_STATUS shows DEGRADED
+    n_sub: integrator sub-steps per period. y_bound_m, psi_bound_rad: the model's
+    physical bounds on |y_i| [m] and |psi_i| [rad]; a state beyond them, or not finite,
+    is a diverged model: reported, the converters off, the model held (docs/plant-sim.md).
+    degraded_hold_s: PLANT_STATUS shows DEGRADED
     for this long after an overrun [s]. report_interval_s: how often ``rig plant``
     prints its timing report and warnings [s].
     """
 
     plant: str = bounded(default="plant.toml")
     n_sub: int = bounded(ge=1, le=100, default=1)
+    y_bound_m: float = bounded(gt=0.0, le=0.032, unit="m", default=0.01)
+    psi_bound_rad: float = bounded(gt=0.0, le=0.065, unit="rad", default=0.05)
     degraded_hold_s: float = bounded(gt=0.0, le=3600.0, unit="s", default=1.0)
     report_interval_s: float = bounded(gt=0.0, le=3600.0, unit="s", default=1.0)
     converter: ConverterConfig = dataclasses.field(default_factory=ConverterConfig)
@@ -359,6 +392,10 @@ class PlantSimStatus:
     jacobian_refreshes: how often the integrator rebuilt its Jacobian because a wheel's
     contact regime changed (each costs about 0.7 ms inside a cycle, plant/integrate.py);
     recorder: the recorder's status (state, path, counts, error).
+    fault: the plant's own fault while it holds the converters off ("" when none): a
+    second controller on the bus, or a diverged model state. controller_instance: the
+    instance id of the controller obeyed (-1: none yet); controller_obeyed: its torque
+    is applied now.
     """
 
     t: float
@@ -379,6 +416,9 @@ class PlantSimStatus:
     command_errors: int
     jacobian_refreshes: int
     recorder: RecorderStatus
+    fault: str = ""
+    controller_instance: int = -1
+    controller_obeyed: bool = False
 
     def as_dict(self) -> dict[str, Any]:
         """The snapshot as JSON-ready data."""
@@ -413,7 +453,7 @@ class PlantSimulator:
         self.period = setup.loop.period_s
         """Nominal period [s]."""
         self.params = params if params is not None else load_plant_params(cfg.plant_path)
-        self.iface = PlantCanInterface(setup.bus, codec, bus_factory)
+        self.iface = PlantCanInterface(setup.bus, codec, bus_factory, cfg.converter.watch())
         codec = self.iface.codec
         # model: one integrator per v_R level, built now (0.7 ms each), none in the loop
         self.levels = cfg.roller.levels()
@@ -468,6 +508,20 @@ class PlantSimulator:
         self._lag_a = 1.0 - math.exp(-self.period / c.lag_s) if c.lag_s > 0.0 else 1.0
         self._rate_step = c.rate_limit * self.period if c.rate_limit > 0.0 else _INF
         self.tau_applied = (0.0, 0.0)
+        self.obeyed = False
+        """The controller's torque was applied in the newest cycle."""
+        # the plant's own faults (second controller, diverged model)
+        self.model_fault = ""
+        """Why the model is held ("" while it runs): a state not finite or beyond
+        ``y_bound_m`` / ``psi_bound_rad``."""
+        self.model_faults = 0
+        """Divergences since start."""
+        self._ctrl_faults_seen = 0
+        self._ctrl_fault_shown = ""
+        self.alarms: collections.deque[str] = collections.deque(maxlen=100)
+        """The plant's own faults and their ends, newest last (``rig plant`` prints
+        them as warnings, also with --quiet)."""
+        self.n_alarms = 0
         # faults
         self.scenario = tuple(sorted(scenario, key=lambda f: f.at if f.at is not None else 0.0))
         self._sched: list[Fault] = list(self.scenario)
@@ -699,9 +753,25 @@ class PlantSimulator:
         iface = self.iface
         cmd = iface.tau
         c = self.cfg.converter
-        fresh = iface.torque_t is not None and t - iface.torque_t <= self._cmd_timeout
+        if iface.controller_faults != self._ctrl_faults_seen or (
+            self._ctrl_fault_shown and not iface.controller_fault
+        ):
+            self._controller_fault_changed(t)
+        faulted = bool(self.model_fault or iface.controller_fault)
+        obeyed = not faulted and iface.obeyed(t)
+        self.obeyed = obeyed
+        fresh = obeyed and iface.torque_t is not None and t - iface.torque_t <= self._cmd_timeout
         act = self.tau_act
-        if fresh:
+        off = False  # the converters disabled: torque zero at once, not through the lag
+        if faulted:
+            state = int(ConverterState.FAULT)
+            off = True
+        elif not obeyed:
+            # a controller that acted and went silent: its command timed out
+            silent = iface.armed and iface.ctrl_state in ACTIVE_STATES
+            state = int(ConverterState.CMD_TIMEOUT if silent else ConverterState.READY)
+            off = True
+        elif fresh:
             state = int(ConverterState.ENABLED)
             tol = c.asymmetry_tol
             if abs(cmd[0] + cmd[1]) > tol or abs(cmd[2] + cmd[3]) > tol:
@@ -714,26 +784,31 @@ class PlantSimulator:
         rs = self._rate_step
         cs = self.conv_state
         for k in range(4):
-            target = cmd[k] if fresh else 0.0
-            step = a * (target - act[k])
-            if step > rs:
-                step = rs
-            elif step < -rs:
-                step = -rs
-            act[k] += step
+            if off:
+                act[k] = 0.0
+            else:
+                target = cmd[k] if fresh else 0.0
+                step = a * (target - act[k])
+                if step > rs:
+                    step = rs
+                elif step < -rs:
+                    step = -rs
+                act[k] += step
             cs[k] = state
         tau_f = 0.5 * (act[0] - act[1])
         tau_r = 0.5 * (act[2] - act[3])
         self.tau_applied = (tau_f, tau_r)
-        x = self._stepper.step(self.x, self.tau_applied)
         self.cycles += 1
         self.sim_time = self.cycles * self.period
-        if self.sim_time >= (self._level + 1) * self._ramp_dt and self._level + 1 < len(
-            self.levels
-        ):
-            self._next_level(x)
-        else:
-            self.x = x
+        if not self.model_fault:  # a diverged model is held until cleared
+            x = self._step_model(t)
+            if x is not None:
+                if self.sim_time >= (self._level + 1) * self._ramp_dt and self._level + 1 < len(
+                    self.levels
+                ):
+                    self._next_level(x)
+                else:
+                    self.x = x
         self._sense(t)
         rec = self.recorder
         if rec.recording:  # tuples of floats, ints and bools only; push never blocks
@@ -742,6 +817,85 @@ class PlantSimulator:
             ch = self._ch
             push(ch.state, t_ns, ModelState.row(self.sim_time, self.v_R, self.x))
             push(ch.torque, t_ns, Torque.row(cmd, act, tau_f, tau_r, fresh, state))
+
+    def _step_model(self, t: float) -> NDArray[np.float64] | None:
+        """One period of the model; None (and the model held, reported) if the new
+        state is not finite or beyond its physical bounds, or the step failed."""
+        try:
+            x = self._stepper.step(self.x, self.tau_applied)
+        except (ArithmeticError, ValueError, np.linalg.LinAlgError) as exc:
+            self._diverged(t, f"the model step failed ({type(exc).__name__}: {exc})")
+            return None
+        total = float(x.sum())  # NaN or inf anywhere makes the sum so
+        yb = self.cfg.y_bound_m
+        pb = self.cfg.psi_bound_rad
+        if (
+            total - total == 0.0
+            and abs(x[0]) <= yb
+            and abs(x[1]) <= yb
+            and abs(x[2]) <= pb
+            and abs(x[3]) <= pb
+        ):
+            return x
+        self._diverged(t, self._divergence_text(x))
+        return None
+
+    def _divergence_text(self, x: NDArray[np.float64]) -> str:
+        names = ("y_f", "y_r", "psi_f", "psi_r", "dy_f", "dy_r", "dpsi_f", "dpsi_r")
+        bad = [n for n, v in zip(names, x[:8], strict=True) if not math.isfinite(float(v))]
+        bad += [
+            f"dOmega_{w}"
+            for w, v in zip(("fr", "fl", "rr", "rl"), x[8:12], strict=True)
+            if not math.isfinite(float(v))
+        ]
+        if bad:
+            return f"the model state is not finite ({', '.join(bad)})"
+        yb, pb = self.cfg.y_bound_m, self.cfg.psi_bound_rad
+        out = [
+            f"|{n}| = {abs(float(v)) * 1e3:.2f} {u} > {b * 1e3:.2f} {u}"
+            for n, v, b, u in (
+                ("y_f", x[0], yb, "mm"),
+                ("y_r", x[1], yb, "mm"),
+                ("psi_f", x[2], pb, "mrad"),
+                ("psi_r", x[3], pb, "mrad"),
+            )
+            if not abs(float(v)) <= b
+        ]
+        return f"the model state is beyond its physical bounds ({', '.join(out)})"
+
+    def _diverged(self, t: float, why: str) -> None:
+        """The model diverged: hold it (at the last good state; at equilibrium if that
+        is not finite either), converters off from the next cycle on, report."""
+        if not math.isfinite(float(self.x.sum())):
+            self.x = np.zeros(12)
+            why += "; model reset to equilibrium"
+        else:
+            why += "; model held at its last state"
+        text = f"plant model diverged at t = {self.sim_time:.3f} s: {why}; converters off"
+        self.model_fault = text
+        self.model_faults += 1
+        self._alarm(t, "diverged", text)
+
+    def _controller_fault_changed(self, t: float) -> None:
+        iface = self.iface
+        self._ctrl_faults_seen = iface.controller_faults
+        text = iface.controller_fault
+        if text and text != self._ctrl_fault_shown:
+            self._alarm(t, "second_controller", f"{text}; converters off")
+        elif not text and self._ctrl_fault_shown:
+            self._alarm(
+                t,
+                "second_controller_ended",
+                f"ended: second controller (instance 0x{iface.ctrl_instance:08X} alone "
+                "and not active)",
+            )
+        self._ctrl_fault_shown = text
+
+    def _alarm(self, t: float, code: str, text: str) -> None:
+        """A plant fault or its end: an event (recorded), and a warning for the log."""
+        self._event(t, code, text)
+        self.alarms.append(text)
+        self.n_alarms += 1
 
     def _next_level(self, x: NDArray[np.float64]) -> None:
         """Switch to the next v_R level: omega_ij is kept, so dOmega is re-based."""
@@ -774,6 +928,11 @@ class PlantSimulator:
             psi = old[2 * b + 1]
             if self._stuck_until[b] > t:
                 y, psi = self._stuck_val[b]
+            # never round a NaN or inf (the model is held finite; this is the last guard)
+            if not abs(y) <= 1.0:
+                y = 1.0 if y > 0.0 else -1.0
+            if not abs(psi) <= 1.0:
+                psi = 1.0 if psi > 0.0 else -1.0
             y = round(y / qy) * qy
             psi = round(psi / qp) * qp
             out[2 * b] = y
@@ -810,7 +969,11 @@ class PlantSimulator:
                 self.v_R, int(RollerState.RAMPING if ramping else RollerState.AT_SPEED)
             )
         degraded = t - self._last_overrun_t < self.cfg.degraded_hold_s
-        self.plant_state = int(PlantState.DEGRADED if degraded else PlantState.RUNNING)
+        self.plant_state = int(
+            PlantState.FAULT
+            if self.model_fault or iface.controller_fault
+            else (PlantState.DEGRADED if degraded else PlantState.RUNNING)
+        )
         if due("PLANT_STATUS", t, dt) and drop[_I_STATUS] <= t:
             iface.send_status(self.plant_state, self.overruns, self._active_until > t)
         if self._pending_errors:
@@ -916,6 +1079,10 @@ class PlantSimulator:
         self._active_until = t
         self._next_expiry = t
         self._expire(t)
+        if self.model_fault:
+            self.x = np.zeros(12)
+            self.model_fault = ""
+            self._alarm(t, "diverged_ended", "ended: diverged model (reset to equilibrium)")
 
     def _expire(self, t: float) -> None:
         """End the faults whose time is up; find the next expiry."""
@@ -986,4 +1153,7 @@ class PlantSimulator:
             command_errors=self.n_command_errors,
             jacobian_refreshes=sum(st.refreshes for st in self._steppers),
             recorder=self.recorder.status(),
+            fault=self.model_fault or self.iface.controller_fault,
+            controller_instance=self.iface.ctrl_instance,
+            controller_obeyed=self.obeyed,
         )

@@ -19,7 +19,7 @@ names the controller this side obeys (the owner: the first instance heard, or a 
 once the owner has been silent for :attr:`ControllerWatch.heartbeat_timeout_s`). A
 second instance beside a live owner, or the TORQUE_CMD and heartbeat counters jumping
 back and forth (two senders interleaving: more than
-:attr:`ControllerWatch.counter_error_limit` REPEATED/SEQUENCE errors within
+:attr:`ControllerWatch.counter_error_limit` REPEATED/SEQUENCE/SYNC results within
 :attr:`ControllerWatch.counter_error_window_s`), latches
 :attr:`PlantCanInterface.controller_fault`, a sentence naming it. :meth:`obeyed` says
 whether the torque may be applied: no such fault, the owner's heartbeat live and
@@ -59,7 +59,11 @@ TX_FRAMES = RIG_RX_FRAMES
 ACTIVE_STATES = frozenset({int(CtrlState.RUNNING), int(CtrlState.QUICKSTOP)})
 """Heartbeat states in which the controller acts: the converters apply its torque."""
 
-_COUNTER_ERRORS = (E2EStatus.REPEATED, E2EStatus.SEQUENCE)
+_COUNTER_ERRORS = (E2EStatus.REPEATED, E2EStatus.SEQUENCE, E2EStatus.SYNC)
+"""Counter results that count towards the interleave check. One sender gives a SYNC at
+its start and after a timeout, a SEQUENCE per loss; two interleaved senders give one of
+the three on nearly every frame (after the first error the receiver never gets the two
+consecutive counters it needs to re-synchronise)."""
 _CRC_VALID = (E2EStatus.REPEATED, E2EStatus.SEQUENCE, E2EStatus.SYNC)
 _EPS = 1e-9
 """Time tolerance [s]: loop times are k * period in floats."""
@@ -71,7 +75,7 @@ class ControllerWatch:
 
     heartbeat_timeout_s: the controller is live while its newest valid heartbeat is at
     most this old [s] (> 0); an owner silent for longer may be replaced by another
-    instance. counter_error_limit: REPEATED and SEQUENCE errors of TORQUE_CMD and
+    instance. counter_error_limit: REPEATED, SEQUENCE and SYNC results of TORQUE_CMD and
     CTRL_HEARTBEAT together (>= 1) that, within counter_error_window_s [s] (> 0), mean a
     second sender. clear_s: quiet time before a second-controller fault may clear [s]
     (> 0).
@@ -187,7 +191,8 @@ class PlantCanInterface(CanInterface[PlantOutputs]):
         self.other_instance = -1
         """Instance id of the newest heartbeat beside the owner's (-1: none)."""
         self.counter_errors = 0
-        """REPEATED and SEQUENCE errors of the controller's frames since activation."""
+        """REPEATED, SEQUENCE and SYNC results of the controller's frames since
+        activation."""
         self.takeovers = 0
         """Times a new instance became the owner (the first one included)."""
         self._evidence_t = -float("inf")

@@ -24,7 +24,7 @@ from typing import Any
 import pytest
 
 from roller_rig.control.cascade import RESET_STATE, CascadeState, load_controller_params, step
-from roller_rig.drivers.can_rig import PlantState, RigCanInterface
+from roller_rig.drivers.can_rig import CtrlState, PlantState, RigCanInterface
 from roller_rig.drivers.registry import BusConfig
 from roller_rig.drivers.zenoh_session import ZenohSessionConfig, closing_session
 from roller_rig.rig.config import from_table
@@ -84,6 +84,8 @@ class Controller:
             self.t_step = self.t_enable + 0.3
         assert self.t_step is not None
         enabled = t >= self.t_enable
+        # the converters obey only a live heartbeat that says RUNNING, after READY
+        self.iface.set_heartbeat(CtrlState.RUNNING if enabled else CtrlState.READY, 0)
         ref = self.ref if t >= self.t_step else self.zero
         self.state, out = step(self.p, self.state, m, ref, self.p.tau_max, enabled)
         self.cmd = out.command
@@ -139,6 +141,8 @@ def test_two_process_closed_loop_tracks_a_2mm_step() -> None:
             f'bus.channel="{channel}"',
             "--set",
             f'bus.zenoh.listen=["tcp/127.0.0.1:{bus_port}"]',
+            "--set",
+            "plant_sim.command.enabled=true",  # the fault port is off unless asked for
             "--set",
             f'plant_sim.command.zenoh.listen=["tcp/127.0.0.1:{cmd_port}"]',
             "--set",

@@ -133,7 +133,7 @@ class ConverterConfig:
     heartbeat_timeout_s: the converters obey the controller while its newest valid
     CTRL_HEARTBEAT is at most this old and says RUNNING or QUICKSTOP [s]; otherwise
     their torque is zero at once.
-    counter_error_limit, counter_error_window_s: this many REPEATED/SEQUENCE errors of
+    counter_error_limit, counter_error_window_s: this many REPEATED/SEQUENCE/SYNC results of
     TORQUE_CMD and CTRL_HEARTBEAT within the window [s] mean two interleaved senders: a
     second controller (FAULT).
     second_controller_clear_s: that fault clears after this long without a sign of a

@@ -309,7 +309,9 @@ class HilRig:
                       "safety.overrun_limit=100000",
                       f'operator.zenoh.listen=["tcp/127.0.0.1:{self.op_port}"]',
                       *settings.extra_daemon)
+        # the fault port is off unless asked for: these tests inject faults through it
         plant_set = (*settings.bus, *slowed, "recorder.enabled=false",
+                     "plant_sim.command.enabled=true",
                      f'plant_sim.command.zenoh.listen=["tcp/127.0.0.1:{self.cmd_port}"]',
                      *settings.extra_plant)
         self.daemon_argv = ["run", *(f for o in daemon_set for f in ("--set", o))]

@@ -516,7 +516,6 @@ class PlantSimulator:
         ``y_bound_m`` / ``psi_bound_rad``."""
         self.model_faults = 0
         """Divergences since start."""
-        self._ctrl_faults_seen = 0
         self._ctrl_fault_shown = ""
         self.alarms: collections.deque[str] = collections.deque(maxlen=100)
         """The plant's own faults and their ends, newest last (``rig plant`` prints
@@ -753,9 +752,7 @@ class PlantSimulator:
         iface = self.iface
         cmd = iface.tau
         c = self.cfg.converter
-        if iface.controller_faults != self._ctrl_faults_seen or (
-            self._ctrl_fault_shown and not iface.controller_fault
-        ):
+        if iface.controller_fault != self._ctrl_fault_shown:  # rare: a fault, its end
             self._controller_fault_changed(t)
         faulted = bool(self.model_fault or iface.controller_fault)
         obeyed = not faulted and iface.obeyed(t)
@@ -878,7 +875,6 @@ class PlantSimulator:
 
     def _controller_fault_changed(self, t: float) -> None:
         iface = self.iface
-        self._ctrl_faults_seen = iface.controller_faults
         text = iface.controller_fault
         if text and text != self._ctrl_fault_shown:
             self._alarm(t, "second_controller", f"{text}; converters off")

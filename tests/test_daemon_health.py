@@ -6,7 +6,12 @@ from __future__ import annotations
 import pytest
 
 from roller_rig.drivers.can_rig import ConverterState, CtrlState
-from roller_rig.rig.daemon.health import HEARTBEAT_STATE, converter_fault, heartbeat_state
+from roller_rig.rig.daemon.health import (
+    HEARTBEAT_STATE,
+    ForeignFrames,
+    converter_fault,
+    heartbeat_state,
+)
 from roller_rig.rig.daemon.safety import State
 
 NONE_YET = -1
@@ -51,3 +56,11 @@ def test_the_heartbeat_table_is_one_to_one() -> None:
     assert set(HEARTBEAT_STATE) == set(State)
     assert set(HEARTBEAT_STATE.values()) == set(CtrlState)
 
+
+
+def test_foreign_frames_count_within_the_window() -> None:
+    f = ForeignFrames(3)
+    assert [f.update(t) for t in (0, 0, 2, 2, 2, 2, 5)] == [0, 0, 2, 2, 2, 0, 3]
+    # the driver restarted its count at activation: a fresh start, not a negative count
+    assert f.update(1) == 3
+    assert f.update(1) == 3 and f.update(1) == 0

@@ -633,3 +633,42 @@ def test_stuck_sensor_faults_at_exactly_n_repeated_frames() -> None:
     m = machine(dataclasses.replace(CFG, laser_frozen_cycles=0))
     to_running(m)
     assert _first_fault_cycle(m, [bad(laser_frozen_f=10_000)] * 5) is None
+
+
+# -- a second controller on the bus ------------------------------------------------
+
+
+def test_a_second_controller_faults_first_and_names_both_instances() -> None:
+    m = machine()
+    to_running(m)
+    # also bus-off: the second controller is the cause named (it comes first)
+    out = m.step(
+        bad(foreign_controller_frames=3, foreign_instance=0xB0B0, own_instance=0xA11C, bus_off=True)
+    )
+    assert out.state == State.FAULT and out.torque_limit_Nm == 0.0
+    assert out.fault == (
+        "second controller on the bus: instance 0x0000B0B0 beside 0x0000A11C "
+        f"(3 of its frames in the last {CFG.e2e_window_cycles} cycles)"
+    )
+    # a torque frame only (no readable heartbeat): no id, the count and our own id
+    m2 = machine()
+    to_ready(m2)
+    out = m2.step(bad(foreign_controller_frames=1, own_instance=0xA11C))
+    assert out.state == State.FAULT
+    assert out.fault.startswith(
+        "second controller on the bus: 1 TORQUE_CMD/CTRL_HEARTBEAT frame(s) that this "
+        "controller (instance 0x0000A11C) did not send"
+    )
+
+
+def test_reset_is_refused_while_the_second_controller_sends() -> None:
+    m = machine()
+    to_ready(m)
+    m.step(bad(foreign_controller_frames=1))
+    out = m.step(bad(foreign_controller_frames=1), Request.RESET)
+    assert out.state == State.FAULT and out.request_result is not None
+    assert not out.request_result.accepted
+    assert out.request_result.reason.startswith("fault persists: second controller on the bus")
+    out = m.step(OK, Request.RESET)
+    assert out.state == State.DISABLED and out.request_result is not None
+    assert out.request_result.accepted

@@ -281,3 +281,70 @@ def test_a_diverging_model_is_reported_and_the_plant_runs_on(
 def _obeys_ready(iface: RigCanInterface) -> bool:
     """The plant reports its converters READY: it hears the controller, not active."""
     return iface.conv_state == [int(ConverterState.READY)] * 4
+
+
+def test_a_forged_torque_stream_after_the_daemon_is_gone_is_not_applied(
+    tmp_path: Path, channel: str
+) -> None:
+    """The daemon runs the plant, then goes away; a forger takes its bus port (the
+    plant reconnects to it) and sends valid 5 N m torque frames with RUNNING heartbeats
+    of its own instance. The plant hears it (it becomes the controller heard) but does
+    not apply its torque: it never said it was not active. The converters stay READY
+    at zero torque and the model does not move."""
+    port_a = _free_port()
+    cfg = load_rig_config(
+        overrides=(
+            f'bus.channel="{channel}"',
+            f'bus.zenoh.listen=["tcp/127.0.0.1:{port_a}"]',
+            "recorder.enabled=false",
+            *TOLERANT,
+        )
+    )
+    daemon = Daemon(cfg, apply_rt=False)
+    forger: Sender | None = None
+    proc = None
+    end: Callable[[], tuple[str, str]] | None = None
+    out = err = ""
+    try:
+        daemon.start()
+        proc, end = _plant(channel, [port_a], tmp_path)
+        iface = daemon.iface
+        assert _wait(lambda: daemon.state() is State.READY, 60.0), daemon.status()
+        cmd = daemon.submit(Request.ENABLE)
+        assert _wait(lambda: cmd.result is not None, 5.0) and cmd.result and cmd.result.accepted
+        assert _wait(lambda: iface.conv_state == [int(ConverterState.ENABLED)] * 4, 20.0)
+        daemon.stop()  # the daemon is gone; its port is free
+        forger = Sender(_bus(channel, [port_a], []), instance=OTHER)
+        forger.state = CtrlState.RUNNING
+        forger.command = TorqueCommand(5.0, 5.0)
+        forger.sending = True
+        f = forger.iface
+        # the plant is back on the bus (its frames reach the forger) ...
+        assert _wait(lambda: f.plant_state >= 0 and f.conv_state[0] >= 0, 30.0)
+        # ... and for 2 s of 5 N m frames its converters stay READY at zero torque
+        ready = [int(ConverterState.READY)] * 4
+        deadline = time.monotonic() + 2.0
+        while time.monotonic() < deadline:
+            assert f.conv_state == ready, f.conv_state
+            assert f.tau_act == [0.0] * 4, f.tau_act
+            time.sleep(0.01)
+        assert f.plant_state == PlantState.RUNNING or f.plant_state == PlantState.DEGRADED
+        # unpowered, the bridges drift slowly (the model's unstable real mode); 5 N m
+        # applied would yaw them past 50 mrad within 0.1 s
+        laser = f.laser
+        assert laser is not None and abs(laser.y_f) < 1e-3 and abs(laser.psi_f) < 5e-3, laser
+        assert proc.poll() is None
+    finally:
+        if forger is not None:
+            forger.close()
+        daemon.stop()
+        if end is not None:
+            out, err = end()
+    assert proc is not None and proc.returncode == 0, (out, err)
+    assert "diverged" not in err, err
+    # the plant did receive the forged frames: its newest valid command was 5 N m on
+    # many cycles, and not one of them was applied
+    tq = logread.load_topic(_recording(out), "/plant/torque")
+    forged = tq["cmd_fr"] == 5.0
+    assert forged.sum() > 500, int(forged.sum())
+    assert (tq["tau_fr"][forged] == 0.0).all() and not tq["fresh"][forged].any()

@@ -208,7 +208,8 @@ def run(args: argparse.Namespace) -> int:
         f"plant: stopped after {st.cycles} cycles, simulated {st.sim_time:.3f} s, "
         f"{st.overruns} overrun(s), {st.lost_periods} period(s) lost "
         f"({st.lost_time_s * 1e3:.1f} ms), {st.torque_frames} torque frames, "
-        f"{st.asymmetric_cycles} asymmetric, {st.faults_applied} fault(s) applied{timing}",
+        f"{st.asymmetric_cycles} asymmetric, {st.faults_applied} fault(s) applied{timing}"
+        f"{'; plant FAULT: ' + st.fault if st.fault else ''}",
         flush=True,
     )
     rec = st.recorder

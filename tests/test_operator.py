@@ -72,6 +72,17 @@ class Live:
         assert self.client is not None
         return self.client.command(name, args)
 
+    def record_outcome(self, timeout_s: float = 20.0) -> dict[str, Any]:
+        """The newest recording action's outcome from the status, once it is done."""
+        assert self.client is not None
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            out = self.client.status().get("record_action")
+            if out is not None and out["done"]:
+                return dict(out)
+            time.sleep(0.05)
+        raise AssertionError("the recording action did not finish")
+
     def wait_state(self, state: str, timeout_s: float = 5.0) -> None:
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
@@ -139,7 +150,7 @@ def test_commands_round_trip_over_zenoh(live: Live) -> None:
     assert (a["y_ref_f"], a["y_ref_r"]) == (0.002, 0.0)
     assert wait_for(lambda: live.daemon.cycle.reference.y_ref_f == 0.002)
     a = live.cmd("ref", z=1)
-    assert not a["accepted"] and "unknown: z" in a["reason"]
+    assert not a["accepted"] and a["reason"].startswith("unknown argument(s) 'z'")
 
     a = live.cmd("reset")
     assert not a["accepted"] and a["reason"] == "nothing to reset (state RUNNING)"
@@ -151,17 +162,25 @@ def test_commands_round_trip_over_zenoh(live: Live) -> None:
 
     time.sleep(0.3)  # at least one loop-statistics period (0.2 s here)
     a = live.cmd("record", action="stop")
-    assert a["accepted"] and "recording stopped" in a["reason"], a
+    assert a["accepted"] and a["status"] == "stopping", a
+    assert a["reason"].startswith("stopping the recording ")
+    out = live.record_outcome()
+    assert out["action"] == "stop" and out["accepted"], out
+    assert out["result"].startswith("recording stopped: " + a["path"])
     counts = {c.topic: c.count for c in logread.read_info(a["path"]).channels}
-    assert counts[Operator.topic] == 8  # every command answered before the stop
     assert counts[LoopSummary.topic] >= 1
     ops = [m.data for m in logread.iter_messages(a["path"], Operator.topic)]
+    # every command answered before the stop (the stop's own answer may race it)
+    assert [o["command"] for o in ops[:8]] == [
+        "enable", "enable", "ref", "ref", "ref", "reset", "quickstop", "disable"]
     assert ops[0] == {"command": "enable", "arguments": "{}", "accepted": True,
                       "reason": "enable requested by the operator"}
     a = live.cmd("record", action="stop")
     assert not a["accepted"] and a["reason"].startswith("not recording")
     a = live.cmd("record", action="start", tag="op-test")
-    assert a["accepted"] and a["path"].endswith("-op-test.mcap")
+    assert a["accepted"] and a["status"] == "starting", a
+    out = live.record_outcome()
+    assert out["accepted"] and out["result"].endswith("-op-test.mcap"), out
     a = live.cmd("record", action="start")
     assert not a["accepted"] and a["reason"].startswith("already recording")
     a = live.cmd("record", action="pause")

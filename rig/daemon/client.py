@@ -6,14 +6,17 @@ rig/daemon/operator.py.
 
 from __future__ import annotations
 
+import itertools
 import json
 import time
 from collections.abc import Callable, Mapping
 from typing import Any
 
+import zenoh
+
 from roller_rig.drivers.zenoh_session import ZenohSessionConfig, open_session
+from roller_rig.rig.daemon.commands import COMMANDS, STOP_COMMANDS
 from roller_rig.rig.daemon.config import OperatorConfig
-from roller_rig.rig.daemon.operator import COMMANDS
 from roller_rig.rig.errors import OperationError
 
 
@@ -22,6 +25,10 @@ class OperatorClient:
 
     config: the daemon's ``[operator]`` table; its zenoh endpoints are mirrored (the
     client connects to what the daemon listens on) unless ``connect`` is given.
+
+    Every query carries the session's id as its source info: the daemon names the
+    sender by it in its logs and rate-limits per sender (a declared identity, not an
+    authenticated one).
     """
 
     def __init__(self, config: OperatorConfig, connect: tuple[str, ...] = ()) -> None:
@@ -37,6 +44,7 @@ class OperatorClient:
             )
         self.zenoh = z
         self.session: Any = open_session(z)
+        self._sn = itertools.count(1)
 
     def close(self) -> None:
         """Close the session (always, in ``finally``)."""
@@ -70,7 +78,8 @@ class OperatorClient:
             time.sleep(min(0.05, max(0.0, deadline - time.monotonic())))
 
     def _get(self, key: str, payload: str, timeout_s: float) -> dict[str, Any]:
-        for reply in self.session.get(key, payload=payload, timeout=timeout_s):
+        info = zenoh.SourceInfo(self.session.id, next(self._sn))
+        for reply in self.session.get(key, payload=payload, timeout=timeout_s, source_info=info):
             if reply.ok is not None:
                 doc = json.loads(reply.ok.payload.to_string())
                 if not isinstance(doc, dict):
@@ -84,10 +93,13 @@ class OperatorClient:
     ) -> dict[str, Any]:
         """Send command ``name`` (see :data:`COMMANDS`) and return the daemon's answer
         (keys: command, accepted, reason, state, ...). OperationError if no daemon
-        answers within ``wait_s`` [s] (plus the daemon's command timeout)."""
+        answers within ``wait_s`` [s] (plus the daemon's command timeout). A stop
+        (estop, quickstop) is sent at once, without waiting for the daemon's token
+        first."""
         if name not in COMMANDS:
             raise OperationError(f"unknown command {name!r}; known: {', '.join(COMMANDS)}")
-        self.wait_for_daemon(wait_s)
+        if name not in STOP_COMMANDS:
+            self.wait_for_daemon(wait_s)
         return self._get(
             self.cfg.key(f"cmd/{name}"),
             json.dumps(dict(arguments or {})),
@@ -95,9 +107,13 @@ class OperatorClient:
         )
 
     def status(self, wait_s: float = 2.0) -> dict[str, Any]:
-        """The daemon's status document."""
+        """The daemon's status document; OperationError if the daemon refused the
+        query (e.g. the rate limit)."""
         self.wait_for_daemon(wait_s)
-        return self._get(self.cfg.key("status"), "", wait_s)
+        doc = self._get(self.cfg.key("status"), "", wait_s)
+        if doc.get("accepted") is False:
+            raise OperationError(f"status refused: {doc.get('reason')}")
+        return doc
 
     def subscribe(self, suffix: str, callback: Callable[[dict[str, Any]], None]) -> Any:
         """Subscribe to ``P/<suffix>`` (e.g. "telemetry/state") with a JSON callback."""

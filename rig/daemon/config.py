@@ -87,6 +87,19 @@ class OperatorConfig:
     y_ref_rate_m_s: slew-rate limit of the reference applied in the loop [m/s].
     command_timeout_s: longest wait for the loop's decision on a command [s].
     poll_interval_s: the operator thread's poll period [s].
+    stop_poll_s: how often the stop answerer looks for the loop's decision on an estop
+        or quickstop [s].
+    max_payload_bytes: largest command payload read [B]; larger ones are refused unread.
+    max_json_depth: deepest bracket nesting of a payload, checked before parsing.
+    max_number_digits: most digits in one run of a payload (a number), checked before
+        parsing.
+    max_tag_length: longest recording tag [characters].
+    rate_limit_per_s: commands (and status queries) per second each sender may send on
+        average [1/s]; estop and quickstop are never limited.
+    rate_limit_burst: commands a sender may send at once before the rate applies.
+    rate_limit_senders: senders with a bucket of their own; beyond, new senders share one.
+    max_waiting: loop commands (and, separately, status queries) waiting for an answer;
+        more are refused as busy.
     zenoh: the operator interface's own zenoh session.
     """
 
@@ -98,6 +111,15 @@ class OperatorConfig:
     y_ref_rate_m_s: float = bounded(gt=0.0, le=10.0, unit="m/s", default=0.020)
     command_timeout_s: float = bounded(gt=0.0, le=60.0, unit="s", default=0.5)
     poll_interval_s: float = bounded(gt=0.0, le=0.1, unit="s", default=0.002)
+    stop_poll_s: float = bounded(gt=0.0, le=0.01, unit="s", default=2e-4)
+    max_payload_bytes: int = bounded(ge=64, le=65536, unit="B", default=1024)
+    max_json_depth: int = bounded(ge=1, le=64, default=4)
+    max_number_digits: int = bounded(ge=1, le=400, default=32)
+    max_tag_length: int = bounded(ge=1, le=200, unit="characters", default=64)
+    rate_limit_per_s: float = bounded(gt=0.0, le=100_000.0, unit="1/s", default=20.0)
+    rate_limit_burst: int = bounded(ge=1, le=100_000, default=40)
+    rate_limit_senders: int = bounded(ge=1, le=100_000, default=256)
+    max_waiting: int = bounded(ge=1, le=100_000, default=64)
     zenoh: ZenohSessionConfig = dataclasses.field(
         default_factory=lambda: ZenohSessionConfig(listen=("tcp/127.0.0.1:7470",))
     )

@@ -23,6 +23,7 @@ an immutable object replaced once per cycle.
 from __future__ import annotations
 
 import collections
+import itertools
 import time
 from collections.abc import Callable
 from typing import Protocol
@@ -73,16 +74,56 @@ class LoopCommand:
     pops one per cycle, steps the safety machine with ``request`` and sets ``state`` and
     then ``result`` (plain attribute stores, atomic in CPython). ``cancelled`` (set by
     the operator thread after its timeout) makes the loop skip a command it has not
-    taken yet.
+    taken yet. ``epoch`` is the loop's stop count when the command was sent
+    (:attr:`DaemonCycle.stop_epoch`): a command sent before a stop the loop has since
+    decided is withdrawn, not carried out (an ``enable`` queued behind an estop never
+    runs after it).
     """
 
-    __slots__ = ("cancelled", "request", "result", "state")
+    __slots__ = ("cancelled", "epoch", "request", "result", "state")
 
-    def __init__(self, request: Request) -> None:
+    def __init__(self, request: Request, epoch: int = 0) -> None:
         self.request = request
+        self.epoch = epoch
         self.result: RequestResult | None = None
         self.state: State | None = None
         self.cancelled = False
+
+
+class StopSlot:
+    """A one-slot channel to the loop for a stop request (estop, quickstop) that
+    bypasses the command queue and takes no lock.
+
+    Any thread calls :meth:`ask` (two plain attribute operations); the loop compares
+    ``requested`` with the value it saw last at the start of every cycle, before the
+    command queue, and when they differ steps the safety machine with ``request``, then
+    stores ``result`` and ``state`` and advances ``taken``. The asker waits until
+    ``taken`` exceeds the value :meth:`ask` returned: that decision was made in a cycle
+    that started after the asker read ``taken``, so ``state`` is the state after a stop
+    decided after the request was made. A request is never lost: every :meth:`ask`
+    stores a new value, which the loop sees in its next cycle.
+    """
+
+    __slots__ = ("_counter", "request", "requested", "result", "seen", "state", "taken")
+
+    def __init__(self, request: Request) -> None:
+        self.request = request
+        self._counter = itertools.count(1)
+        self.requested = 0
+        """The newest request number (written by askers, read by the loop)."""
+        self.seen = 0
+        """The request number the loop took last (loop only)."""
+        self.taken = 0
+        """Stop decisions made by the loop (loop only; askers wait for it to advance)."""
+        self.result: RequestResult | None = None
+        self.state: State | None = None
+
+    def ask(self) -> int:
+        """Request the stop (any thread, never blocks); returns the decision count to
+        wait past: the request is decided once ``taken`` is greater."""
+        before = self.taken
+        self.requested = next(self._counter)  # next() on a count is atomic in CPython
+        return before
 
 
 class CycleOwner(Protocol):
@@ -98,6 +139,8 @@ class CycleOwner(Protocol):
     ch: ChannelIds
     commands: collections.deque[LoopCommand]
     """Discrete commands for the loop, appended by other threads."""
+    stops: tuple[StopSlot, ...]
+    """The stop slots (estop first), read every cycle before ``commands``."""
     reference_target: tuple[float, float]
     """The operator's reference (y_ref_f, y_ref_r) [m], a single-slot latest value."""
     transitions: collections.deque[tuple[int, Transition]]
@@ -155,6 +198,13 @@ class DaemonCycle:
         self.command: TorqueCommand = ZERO_TORQUE
         self.health: RigHealth | None = None
         self.cycles = 0
+        self.stop_epoch = 0
+        """Stop decisions made so far (estop and quickstop slots); a queued command sent
+        at an older epoch is withdrawn (:class:`LoopCommand`)."""
+        self._withdrawn = {
+            r: RequestResult(r, False, "withdrawn: a stop was decided after it was sent")
+            for r in Request
+        }
         self.t = 0.0
         """Loop time of the newest cycle [s]."""
         self.t_ns = 0
@@ -205,13 +255,30 @@ class DaemonCycle:
         """Commands in, watchdog inputs, safety step, controller step, records out."""
         d = self.d
         iface = self.iface
-        # 1. The operator's newest command (one per cycle) and reference.
+        # 1. The operator's newest command (one per cycle): a stop slot first (estop
+        # before quickstop), else the queue; then the reference.
         cmd: LoopCommand | None = None
         request: Request | None = None
-        commands = d.commands
-        while commands:
-            head = commands.popleft()
-            if not head.cancelled:
+        stop: StopSlot | None = None
+        for slot in d.stops:
+            asked = slot.requested
+            if asked != slot.seen:
+                slot.seen = asked
+                stop = slot
+                request = slot.request
+                break
+        if stop is None:
+            commands = d.commands
+            epoch = self.stop_epoch
+            while commands:
+                head = commands.popleft()
+                if head.cancelled:
+                    continue
+                if head.epoch != epoch:
+                    prev_out = self.safety_out
+                    head.state = prev_out.state if prev_out is not None else State.DISABLED
+                    head.result = self._withdrawn[head.request]
+                    continue
                 cmd = head
                 request = head.request
                 break
@@ -284,6 +351,11 @@ class DaemonCycle:
         if cmd is not None:
             cmd.state = out.state
             cmd.result = out.request_result
+        elif stop is not None:
+            stop.result = out.request_result
+            stop.state = out.state
+            stop.taken += 1
+            self.stop_epoch += 1
         state, ctl = step(
             self.params, self.ctrl_state, m, ref, out.torque_limit_Nm, out.controller_active
         )

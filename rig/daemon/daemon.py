@@ -34,7 +34,7 @@ from roller_rig.drivers.codec import Codec
 from roller_rig.rig.daemon import channels
 from roller_rig.rig.daemon.channels import LoopSummary, Operator
 from roller_rig.rig.daemon.config import RigConfig
-from roller_rig.rig.daemon.cycle import DaemonCycle, LoopCommand
+from roller_rig.rig.daemon.cycle import DaemonCycle, LoopCommand, StopSlot
 from roller_rig.rig.daemon.safety import Request, SafetyMachine, State, Transition
 from roller_rig.rig.errors import InitializationError, OperationError, RigError
 from roller_rig.rig.recording.recorder import Recorder, RecorderStatus, shipper_rt
@@ -82,6 +82,12 @@ class Daemon:
         """The recording's channel ids (the catalogue's channels)."""
         self.commands: collections.deque[LoopCommand] = collections.deque()
         """Discrete commands for the loop (append here via :meth:`submit`)."""
+        self.estop = StopSlot(Request.ESTOP)
+        """The estop's own slot: the loop reads it first every cycle (:meth:`request_stop`)."""
+        self.quickstop = StopSlot(Request.QUICKSTOP)
+        """The quickstop's own slot, read after the estop's and before the queue."""
+        self.stops: tuple[StopSlot, ...] = (self.estop, self.quickstop)
+        """The stop slots in the loop's order of priority."""
         self.reference_target: tuple[float, float] = (0.0, 0.0)
         """The operator's reference (y_ref_f, y_ref_r) [m], a single-slot latest value;
         the loop slews towards it."""
@@ -185,10 +191,25 @@ class Daemon:
 
     # -- the handoff (any thread but the loop) ------------------------------------------
     def submit(self, request: Request) -> LoopCommand:
-        """Queue a request for the loop; its answer appears in the returned command."""
-        cmd = LoopCommand(request)
+        """Queue a request for the loop; its answer appears in the returned command.
+
+        The loop takes one queued command per cycle; a command queued before a stop
+        the loop then decides is withdrawn (refused) instead of carried out."""
+        cmd = LoopCommand(request, self.cycle.stop_epoch)
         self.commands.append(cmd)
         return cmd
+
+    def request_stop(self, request: Request) -> tuple[StopSlot, int]:
+        """Request an estop or a quickstop past the queue, without a lock (any thread).
+
+        Returns the slot and the decision count to wait past: the loop has decided once
+        ``slot.taken`` is greater (then ``slot.result`` and ``slot.state`` hold the
+        decision). The loop reads the slot at the start of its next cycle.
+        """
+        slot = self.estop if request is Request.ESTOP else self.quickstop
+        if slot.request is not request:
+            raise ValueError(f"{request.value} is not a stop request")
+        return slot, slot.ask()
 
     def set_reference(self, y_ref_f: float, y_ref_r: float) -> None:
         """Set the operator's reference [m] (the caller has checked the range)."""

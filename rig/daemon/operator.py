@@ -1,13 +1,33 @@
 """The zenoh operator interface of the rig daemon (docs/operator.md).
 
-:class:`OperatorInterface` runs one thread beside the control loop, on its own zenoh
-session. It answers commands on queryables (so the caller gets "accepted" or
-"refused" with the reason), publishes telemetry, heartbeat and events, and holds a
-liveliness token. None of it runs on the loop thread: commands reach the loop through
-the daemon's handoffs (:meth:`rig.daemon.Daemon.submit`, a deque, and
-:meth:`rig.daemon.Daemon.set_reference`, a single-slot latest value), and a command
-that needs the loop's decision (enable, disable, quickstop, reset, estop) is answered
-when the loop has decided, or refused after ``command_timeout_s``.
+:class:`OperatorInterface` serves the operator beside the control loop, on its own zenoh
+session. Nothing of it runs on the loop thread, and nothing an operator sends can make
+the emergency stop wait:
+
+* ``P/cmd/estop`` and ``P/cmd/quickstop`` have queryables of their own whose callbacks
+  run on zenoh's network thread (``indirect=False``), read no payload, take no lock and
+  only store a request number into the daemon's stop slot
+  (:meth:`rig.daemon.Daemon.request_stop`), which the loop reads at the start of every
+  cycle before its command queue. A thread of their own ("rig-stop") answers them
+  once the loop has decided (the slot's decision count advanced), at most
+  ``command_timeout_s`` later.
+* Every other command arrives on ``P/cmd/**`` into a channel of
+  :data:`COMMAND_BACKLOG` queries that one thread ("rig-commands") serves, doing only
+  bounded work per query: the sender's rate limit, the payload limits and the parse
+  (rig/daemon/commands.py), then either an answer at once (``ref``, refusals), a queued
+  loop command (enable, disable, reset: answered by the operator thread when the loop
+  has decided), or a recording action handed to the recording worker ("rig-record":
+  Recorder.start and Recorder.stop do file I/O and join threads, so they never run on
+  a zenoh or operator thread; the answer says "starting"/"stopping" and the status
+  shows the outcome).
+* ``P/status`` queries are rate-limited in their callback and served by the operator
+  thread ("rig-operator"), which also answers queued loop commands and publishes
+  telemetry, heartbeat and events.
+
+zenoh runs each callback queryable's callbacks one after the other on one thread (a
+callback that blocks delays every later query on that queryable, from any session),
+and a callback channel that fills blocks the network link it is fed from: hence the
+stop path has its own queryables, and no callback here waits for anything.
 
 Key expressions, ``P`` = ``[operator] key_prefix`` (default ``rig/daemon``):
 
@@ -30,21 +50,37 @@ other side, used by ``rig ctl``.
 
 from __future__ import annotations
 
+import collections
 import json
 import math
+import queue
 import threading
 import time
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass
 from typing import Any
 
+from zenoh.handlers import Callback, FifoChannel
+
 from roller_rig.drivers.zenoh_session import open_session
+from roller_rig.rig.daemon.commands import (
+    BRIDGES,
+    COMMANDS,
+    QUEUED_COMMANDS,
+    STOP_COMMANDS,
+    Command,
+    Refusal,
+    parse_command,
+)
 from roller_rig.rig.daemon.config import OperatorConfig
-from roller_rig.rig.daemon.cycle import LoopCommand
+from roller_rig.rig.daemon.cycle import LoopCommand, StopSlot
 from roller_rig.rig.daemon.daemon import Daemon
+from roller_rig.rig.daemon.ratelimit import RateLimiter
 from roller_rig.rig.daemon.safety import Request, State
-from roller_rig.rig.errors import OperationError, RigError
+from roller_rig.rig.errors import RigError
 from roller_rig.rig.runtime.rt import set_helper_rt
+
+__all__ = ["BRIDGES", "COMMANDS", "Answer", "OperatorInterface", "check_reference"]
 
 LOOP_COMMANDS: Mapping[str, Request] = {
     "enable": Request.ENABLE,
@@ -54,17 +90,20 @@ LOOP_COMMANDS: Mapping[str, Request] = {
     "estop": Request.ESTOP,
 }
 """Commands the loop decides (through the safety state machine)."""
-COMMANDS = (*LOOP_COMMANDS, "ref", "record")
-"""Every command word of ``P/cmd/<command>``."""
-BRIDGES = ("f", "r", "both")
+COMMAND_BACKLOG = 16384
+"""Queries the command queryable's channel holds for the "rig-commands" thread; when it
+is full, zenoh stops reading the link the queries come from (that sender's link only)."""
+ANONYMOUS = "anonymous"
+"""The sender of a query that carries no source info."""
 
 
 @dataclass(frozen=True, slots=True)
 class Answer:
     """The answer to one operator command.
 
-    accepted: the command was carried out; reason: why (or what was done); state: the
-    safety state after it; extra: command-specific values (e.g. the new reference).
+    accepted: the command was carried out (or, for a recording action, started);
+    reason: why (or what was done); state: the safety state after it; extra:
+    command-specific values (e.g. the new reference).
     """
 
     command: str
@@ -116,7 +155,7 @@ def check_reference(
     bad = [
         f"{name} = {v * 1e3:.3f} mm"
         for name, v, b in (("y_ref_f", new[0], "f"), ("y_ref_r", new[1], "r"))
-        if bridge in (b, "both") and abs(v) > lim
+        if bridge in (b, "both") and not abs(v) <= lim
     ]
     if bad:
         return (
@@ -135,71 +174,222 @@ def check_reference(
     return True, reason, new
 
 
-def _payload_text(query: Any) -> str:
+def query_sender(query: Any) -> str:
+    """The sender of a query: the zenoh session id the querier put in its source info
+    (:class:`rig.daemon.client.OperatorClient` always does), else ``anonymous``.
+
+    This identity is declared by the querier, not authenticated: a peer may claim any
+    session id. It names the sender in logs and keys the rate limit; the rate limit's
+    overflow bucket (rig/daemon/ratelimit.py) keeps invented identities from gaining
+    anything.
+    """
+    try:
+        info = query.source_info
+    except Exception:  # the unstable API may change; the sender is then unknown
+        return ANONYMOUS
+    if info is None:
+        return ANONYMOUS
+    return str(info.source_id.zid)
+
+
+def _payload_bytes(query: Any, limit: int) -> bytes | int:
+    """The query's payload, or its length when over ``limit`` (not copied then)."""
     p = query.payload
-    return p.to_string() if p is not None else ""
-
-
-def parse_arguments(text: str) -> dict[str, Any]:
-    """A command's JSON payload as a dict ("" = no arguments); ValueError if malformed."""
-    if not text.strip():
-        return {}
-    value = json.loads(text)
-    if not isinstance(value, dict):
-        raise ValueError(f"the payload must be a JSON object, got {text!r}")
-    return value
+    if p is None:
+        return b""
+    n = len(p)
+    if n > limit:
+        return n
+    raw: bytes = p.to_bytes()
+    return raw
 
 
 class _Pending:
-    __slots__ = ("arguments", "cmd", "deadline", "name", "query")
+    __slots__ = ("arguments", "cmd", "deadline", "name", "query", "sender")
 
     def __init__(
-        self, query: Any, name: str, arguments: str, cmd: LoopCommand, deadline: float
+        self, query: Any, name: str, arguments: str, cmd: LoopCommand, deadline: float,
+        sender: str,
     ) -> None:
         self.query = query
         self.name = name
         self.arguments = arguments
         self.cmd = cmd
         self.deadline = deadline
+        self.sender = sender
+
+
+class _StopWait:
+    __slots__ = ("arrived", "before", "deadline", "name", "query", "sender", "slot")
+
+    def __init__(
+        self, query: Any, name: str, slot: StopSlot, before: int, arrived: float,
+        deadline: float, sender: str,
+    ) -> None:
+        self.arrived = arrived
+        self.query = query
+        self.name = name
+        self.slot = slot
+        self.before = before
+        self.deadline = deadline
+        self.sender = sender
+
+
+class _RefusalLog:
+    """Refused commands into the daemon's events, naming the sender: at most one line
+    per sender and second, with the count of those left out."""
+
+    def __init__(self, events: collections.deque[str]) -> None:
+        self._events = events
+        self._last: dict[str, tuple[float, int]] = {}
+        self._lock = threading.Lock()
+
+    def note(self, sender: str, command: str, reason: str) -> None:
+        now = time.monotonic()
+        with self._lock:
+            t, skipped = self._last.get(sender, (-math.inf, 0))
+            if now - t < 1.0:
+                self._last[sender] = (t, skipped + 1)
+                return
+            if len(self._last) > 1024:
+                self._last.clear()
+            self._last[sender] = (now, 0)
+        more = f" ({skipped} more refused from this sender in the second before)" if skipped else ""
+        self._events.append(f"refused {command} from {sender}: {reason}{more}")
+
+
+@dataclass(frozen=True, slots=True)
+class RecordOutcome:
+    """The newest recording action of the operator and how it ended.
+
+    action: start or stop; done: finished; accepted: it did what was asked;
+    result: what happened (the path, the counts, or the error).
+    """
+
+    action: str
+    done: bool
+    accepted: bool
+    result: str
+
+
+class _RecordWorker:
+    """Runs Recorder.start and Recorder.stop on a thread of its own, one at a time."""
+
+    def __init__(self, daemon: Daemon) -> None:
+        self.daemon = daemon
+        self.outcome: RecordOutcome | None = None
+        self._jobs: queue.Queue[tuple[str, str | None] | None] = queue.Queue()
+        self.busy = False
+        self._thread = threading.Thread(target=self._run, name="rig-record", daemon=True)
+        self._thread.start()
+
+    def submit(self, action: str, tag: str | None) -> bool:
+        """Hand an action over; False when one is still running (only the command
+        callback thread calls this)."""
+        if self.busy:
+            return False
+        self.busy = True
+        self.outcome = RecordOutcome(action, False, False, f"{action} in progress")
+        self._jobs.put((action, tag))
+        return True
+
+    def close(self, timeout_s: float) -> None:
+        self._jobs.put(None)
+        self._thread.join(timeout_s)
+
+    def _run(self) -> None:
+        rec = self.daemon.recorder
+        while True:
+            job = self._jobs.get()
+            if job is None:
+                return
+            action, tag = job
+            try:
+                if action == "start":
+                    path = rec.start(tag=tag)
+                    outcome = RecordOutcome(action, True, True, f"recording to {path}")
+                else:
+                    st = rec.stop()
+                    outcome = RecordOutcome(
+                        action,
+                        True,
+                        st.state == "stopped",
+                        f"recording {st.state}: {st.path}, {st.written} messages written, "
+                        f"{st.dropped} dropped" + (f"; {st.error}" if st.error else ""),
+                    )
+            except RigError as exc:
+                outcome = RecordOutcome(action, True, False, str(exc))
+            except Exception as exc:  # reported, never kills the worker
+                outcome = RecordOutcome(action, True, False, f"{type(exc).__name__}: {exc}")
+            self.outcome = outcome
+            self.busy = False
+            word = "done" if outcome.accepted else "failed"
+            self.daemon.events.append(f"record {action} {word}: {outcome.result}")
 
 
 class OperatorInterface:
-    """The daemon's operator interface: one thread, one zenoh session.
+    """The daemon's operator interface: its zenoh session, queryables and threads.
 
     daemon: the running daemon; config: the ``[operator]`` table (default: the daemon's).
-    :meth:`open` declares everything and starts the thread; :meth:`close` stops it and
-    closes the session (always call it, in ``finally``: a process with an open session
-    hangs at exit).
+    :meth:`open` declares everything and starts the threads; :meth:`close` stops them
+    and closes the session (always call it, in ``finally``: a process with an open
+    session hangs at exit).
     """
 
     def __init__(self, daemon: Daemon, config: OperatorConfig | None = None) -> None:
         self.daemon = daemon
         self.cfg = config if config is not None else daemon.config.operator
+        cfg = self.cfg
         self.session: Any = None
-        self._thread: threading.Thread | None = None
+        self._threads: list[threading.Thread] = []
         self._stop = threading.Event()
+        self._cmd_prefix = cfg.key("cmd/")
+        self._stop_keys = {cfg.key(f"cmd/{n}"): n for n in STOP_COMMANDS}
+        self._incoming: collections.deque[_Pending] = collections.deque()
+        """Loop commands handed from the command callback to the operator thread."""
         self._pending: list[_Pending] = []
+        self._stop_incoming: collections.deque[_StopWait] = collections.deque()
+        self._stop_wake = threading.Event()
+        self._status_incoming: collections.deque[tuple[Any, str]] = collections.deque()
+        self._limiter = RateLimiter(
+            cfg.rate_limit_per_s, cfg.rate_limit_burst, cfg.rate_limit_senders
+        )
+        self._refusals = _RefusalLog(daemon.events)
+        self._record: _RecordWorker | None = None
         self._pubs: dict[str, Any] = {}
         self._decls: list[Any] = []
         self._heartbeat_seq = 0
         self._recorder_state = ""
         self.errors = 0
-        """Exceptions caught in the operator thread (each also an event)."""
+        """Exceptions caught in the operator's threads and callbacks (each also an event)."""
+        self.stop_latencies: collections.deque[float] = collections.deque(maxlen=10_000)
+        """Seconds from a stop query's arrival in its callback to its answer being sent,
+        newest last (benchmarks, tests)."""
 
     # -- lifecycle ----------------------------------------------------------------------
     def open(self) -> None:
-        """Open the session, declare queryables, publishers and the token, start the thread.
+        """Open the session, declare queryables, publishers and the token, start the
+        threads.
 
         Raises :class:`rig.errors.InitializationError` when the session cannot be opened
         (e.g. the listen port is taken).
         """
         cfg = self.cfg
+        self._stop.clear()
+        self._record = _RecordWorker(self.daemon)
         self.session = open_session(cfg.zenoh)
         try:
             s = self.session
-            self._cmd_q = s.declare_queryable(cfg.key("cmd/*"))
-            self._status_q = s.declare_queryable(cfg.key("status"))
-            self._decls += [self._cmd_q, self._status_q]
+            for key, name in self._stop_keys.items():
+                slot = self.daemon.estop if name == "estop" else self.daemon.quickstop
+                self._decls.append(
+                    s.declare_queryable(
+                        key, Callback(self._stop_callback(key, name, slot), indirect=False)
+                    )
+                )
+            self._cmd_q = s.declare_queryable(cfg.key("cmd/**"), FifoChannel(COMMAND_BACKLOG))
+            self._decls.append(self._cmd_q)
+            self._decls.append(s.declare_queryable(cfg.key("status"), Callback(self._on_status)))
             for name in (
                 "telemetry/state",
                 "telemetry/loop",
@@ -212,45 +402,326 @@ class OperatorInterface:
                 pub = s.declare_publisher(cfg.key(name))
                 self._pubs[name] = pub
                 self._decls.append(pub)
-            self._token = s.liveliness().declare_token(cfg.key("alive"))
-            self._decls.append(self._token)
+            self._decls.append(s.liveliness().declare_token(cfg.key("alive")))
         except Exception:
             self.session.close()
             self.session = None
+            self._record.close(1.0)
             raise
-        self._stop.clear()
-        self._thread = threading.Thread(target=self._run, name="rig-operator", daemon=True)
-        self._thread.start()
+        for target, name in (
+            (self._run, "rig-operator"),
+            (self._answer_stops, "rig-stop"),
+            (self._serve_commands, "rig-commands"),
+        ):
+            t = threading.Thread(target=target, name=name, daemon=True)
+            t.start()
+            self._threads.append(t)
 
     def close(self) -> None:
-        """Stop the thread, answer what is pending, undeclare and close the session."""
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(5.0)
-            self._thread = None
+        """Stop the threads, answer what is pending, undeclare and close the session."""
         session, self.session = self.session, None
-        if session is None:
-            return
-        try:
-            for p in self._pending:
-                p.cmd.cancelled = True
-                self._reply(
-                    p.query,
-                    Answer(
-                        p.name, False, "the daemon is shutting down", self.daemon.state().name, {}
-                    ),
-                )
-            self._pending.clear()
-            for d in reversed(self._decls):
+        if session is not None:
+            for d in reversed(self._decls):  # no new queries from here on
                 try:
                     d.undeclare()
                 except Exception:  # already gone with the session; closing anyway
                     self.errors += 1
             self._decls.clear()
+        self._stop.set()
+        self._stop_wake.set()
+        for t in self._threads:
+            t.join(5.0)
+        self._threads.clear()
+        if self._record is not None:
+            self._record.close(1.0)
+            self._record = None
+        if session is None:
+            return
+        try:
+            state = self.daemon.state().name
+            bye = "the daemon is shutting down"
+            while self._incoming:
+                self._pending.append(self._incoming.popleft())
+            for p in self._pending:
+                p.cmd.cancelled = True
+                self._reply(p.query, Answer(p.name, False, bye, state, {}))
+            self._pending.clear()
+            while self._stop_incoming:
+                w = self._stop_incoming.popleft()
+                self._reply(w.query, Answer(w.name, False, bye, state, {}))
+            while self._status_incoming:
+                q, _ = self._status_incoming.popleft()
+                q.drop()
         finally:
             session.close()
 
-    # -- the thread ---------------------------------------------------------------------
+    # -- the stop path (zenoh network thread, then "rig-stop") -----------------------------
+    def _stop_callback(self, key: str, name: str, slot: StopSlot) -> Any:
+        d = self.daemon
+        incoming = self._stop_incoming
+        wake = self._stop_wake
+        timeout = self.cfg.command_timeout_s
+
+        def on_stop(query: Any) -> None:
+            # No payload, no lock, no queue ahead of the slot: the request is stored
+            # first, everything else follows.
+            if str(query.key_expr) != key:
+                query.drop()  # a wildcard query: answered once, by the command queryable
+                return
+            before = slot.ask()
+            arrived = time.perf_counter()
+            sender = query_sender(query)
+            if not d.loop_alive:
+                self._reply(
+                    query,
+                    Answer(name, False, "the control loop is not running", d.state().name, {}),
+                )
+                return
+            incoming.append(
+                _StopWait(
+                    query, name, slot, before, arrived, time.monotonic() + timeout, sender
+                )
+            )
+            wake.set()
+
+        on_stop.__name__ = f"on_{name}"
+        return on_stop
+
+    def _answer_stops(self) -> None:
+        """The "rig-stop" thread: answer each stop once the loop has decided it."""
+        waiting: list[_StopWait] = []
+        incoming = self._stop_incoming
+        wake = self._stop_wake
+        poll = self.cfg.stop_poll_s
+        while not self._stop.is_set():
+            try:
+                wake.clear()
+                while incoming:
+                    waiting.append(incoming.popleft())
+                if not waiting:
+                    wake.wait(0.1)
+                    continue
+                now = time.monotonic()
+                keep: list[_StopWait] = []
+                for w in waiting:
+                    slot = w.slot
+                    if slot.taken > w.before:
+                        result = slot.result
+                        state = slot.state
+                        ok = result is not None and result.accepted
+                        why = result.reason if result is not None else "no decision"
+                        self._reply(
+                            w.query,
+                            Answer(w.name, ok, why, state.name if state else "", {}),
+                        )
+                        self.stop_latencies.append(time.perf_counter() - w.arrived)
+                        if not ok:
+                            self._refusals.note(w.sender, w.name, why)
+                    elif now >= w.deadline:
+                        why = (
+                            f"{w.name} requested, no decision from the control loop within "
+                            f"{self.cfg.command_timeout_s} s; it stays requested"
+                        )
+                        self._reply(
+                            w.query, Answer(w.name, False, why, self.daemon.state().name, {})
+                        )
+                        self._refusals.note(w.sender, w.name, why)
+                    else:
+                        keep.append(w)
+                waiting = keep
+                if waiting:
+                    time.sleep(poll)
+            except Exception as exc:  # never let the stop answerer die silently
+                self._error(exc)
+        for w in waiting:
+            incoming.append(w)  # answered by close()
+
+    # -- commands (the "rig-commands" thread) ----------------------------------------------
+    def _serve_commands(self) -> None:
+        handler = self._cmd_q.handler
+        while not self._stop.is_set():
+            try:
+                q = handler.recv()
+            except Exception:  # the queryable was undeclared: closing
+                return
+            self._on_command(q)
+
+    def _on_command(self, query: Any) -> None:
+        try:
+            self._command(query)
+        except Exception as exc:  # an answer for every input, whatever went wrong
+            self._error(exc)
+            try:
+                self._reply(
+                    query,
+                    Answer("?", False, f"internal error: {type(exc).__name__}", "", {}),
+                )
+            except Exception:
+                self.errors += 1
+
+    def _refuse(self, query: Any, name: str, reason: str, sender: str, text: str = "") -> None:
+        self._reply(query, Answer(name, False, reason, self.daemon.state().name, {}), text)
+        self._refusals.note(sender, name, reason)
+
+    def _command(self, query: Any) -> None:
+        key = str(query.key_expr)
+        if key in self._stop_keys:
+            query.drop()  # answered by the stop queryable
+            return
+        cfg = self.cfg
+        name = key[len(self._cmd_prefix):] if key.startswith(self._cmd_prefix) else key
+        sender = query_sender(query)
+        if any(c in name for c in "*$?#/"):
+            self._refuse(
+                query, name, f"a command needs its own key, got the key expression {key!r}",
+                sender,
+            )
+            return
+        if not self._limiter.allow(sender):
+            # the cheapest answer there is: a flood costs this thread as little as it can
+            reason = (
+                f"rate limit: more than {cfg.rate_limit_burst} commands at once or "
+                f"{cfg.rate_limit_per_s:g}/s from {sender} (operator.rate_limit_per_s)"
+            )
+            try:
+                query.reply(query.key_expr, json.dumps(
+                    {"command": name[:40], "accepted": False, "reason": reason}
+                ))
+            finally:
+                query.drop()
+            self._refusals.note(sender, name[:40], reason)
+            return
+        raw = _payload_bytes(query, cfg.max_payload_bytes)
+        if isinstance(raw, int):
+            self._refuse(
+                query, name,
+                f"bad payload: payload of {raw} bytes is over the limit of "
+                f"{cfg.max_payload_bytes} bytes (operator.max_payload_bytes)",
+                sender,
+            )
+            return
+        parsed = parse_command(name, raw, cfg)
+        text = raw.decode("utf-8", "replace")
+        if isinstance(parsed, Refusal):
+            self._refuse(query, name, parsed.reason, sender, text)
+            return
+        self._dispatch(query, parsed, text, sender)
+
+    def _dispatch(self, query: Any, c: Command, text: str, sender: str) -> None:
+        d = self.daemon
+        name = c.name
+        if name in STOP_COMMANDS:  # reached only through a wildcard-free key (above)
+            query.drop()
+            return
+        if name in QUEUED_COMMANDS:
+            if not d.loop_alive:
+                self._refuse(query, name, "the control loop is not running", sender, text)
+                return
+            if len(self._incoming) + len(self._pending) >= self.cfg.max_waiting:
+                self._refuse(
+                    query, name,
+                    f"busy: {self.cfg.max_waiting} commands are waiting for the control "
+                    "loop (operator.max_waiting)",
+                    sender, text,
+                )
+                return
+            cmd = d.submit(LOOP_COMMANDS[name])
+            self._incoming.append(
+                _Pending(query, name, text, cmd, time.monotonic() + self.cfg.command_timeout_s,
+                         sender)
+            )
+            return
+        answer = self._ref(c.args) if name == "ref" else self._record_action(c.args)
+        self._reply(query, answer, text)
+        if not answer.accepted:
+            self._refusals.note(sender, name, answer.reason)
+
+    def _ref(self, args: Mapping[str, Any]) -> Answer:
+        d = self.daemon
+        ok, reason, new = check_reference(
+            self.cfg, d.reference_target, args["bridge"], args["y"], args["relative"]
+        )
+        if ok:
+            d.set_reference(*new)
+            state = d.state()
+            if state is not State.RUNNING:
+                reason += f" (state {state.name}: no torque until enabled)"
+        return Answer("ref", ok, reason, d.state().name, {"y_ref_f": new[0], "y_ref_r": new[1]})
+
+    def _record_action(self, args: Mapping[str, Any]) -> Answer:
+        d = self.daemon
+        rec = d.recorder
+        worker = self._record
+        action: str = args["action"]
+        tag: str | None = args["tag"]
+        state = d.state().name
+        if worker is None:
+            return Answer("record", False, "the operator interface is closing", state, {})
+        if worker.busy:
+            busy = worker.outcome.action if worker.outcome is not None else "an action"
+            return Answer(
+                "record", False, f"a recording {busy} is still in progress; see the status",
+                state, {},
+            )
+        st = rec.status()
+        if action == "start":
+            if rec.recording:
+                return Answer("record", False, f"already recording to {st.path}", state, {})
+            worker.submit("start", tag)
+            return Answer(
+                "record", True,
+                f"starting a recording (tag {tag or rec.config.default_tag}); "
+                "the status shows the outcome",
+                state, {"status": "starting"},
+            )
+        if not rec.recording:
+            why = f": {st.error}" if st.error else ""
+            return Answer("record", False, f"not recording (recorder {st.state}{why})", state, {})
+        worker.submit("stop", None)
+        return Answer(
+            "record", True, f"stopping the recording {st.path}; the status shows the outcome",
+            state, {"status": "stopping", "path": st.path},
+        )
+
+    # -- status (the status queryable's callback thread, then the operator thread) --------
+    def _on_status(self, query: Any) -> None:
+        try:
+            sender = query_sender(query)
+            if not self._limiter.allow(sender):
+                self._reply_status_refusal(
+                    query,
+                    f"rate limit: more than {self.cfg.rate_limit_burst} queries at once or "
+                    f"{self.cfg.rate_limit_per_s:g}/s from {sender} (operator.rate_limit_per_s)",
+                )
+                self._refusals.note(sender, "status", "rate limit")
+                return
+            if len(self._status_incoming) >= self.cfg.max_waiting:
+                self._reply_status_refusal(
+                    query,
+                    f"busy: {self.cfg.max_waiting} status queries waiting "
+                    "(operator.max_waiting)",
+                )
+                return
+            self._status_incoming.append((query, sender))
+        except Exception as exc:
+            self._error(exc)
+            query.drop()
+
+    def _reply_status_refusal(self, query: Any, reason: str) -> None:
+        try:
+            query.reply(query.key_expr, json.dumps({"accepted": False, "reason": reason}))
+        finally:
+            query.drop()
+
+    def status(self) -> dict[str, Any]:
+        """The daemon's status document with the newest recording action's outcome."""
+        doc = self.daemon.status()
+        worker = self._record
+        outcome = worker.outcome if worker is not None else None
+        doc["record_action"] = asdict(outcome) if outcome is not None else None
+        return doc
+
+    # -- the operator thread -------------------------------------------------------------
     def _run(self) -> None:
         d = self.daemon
         if d.loop.apply_rt:
@@ -266,7 +737,7 @@ class OperatorInterface:
         while not self._stop.is_set():
             try:
                 now = time.monotonic()
-                self._serve(now)
+                self._serve_status()
                 self._answer_pending(now)
                 self._publish_transitions()
                 self._watch_recorder()
@@ -282,9 +753,12 @@ class OperatorInterface:
                     self._periodic()
                     next_stats = now + cfg.loop_stats_period_s
             except Exception as exc:  # never let the operator thread die silently
-                self.errors += 1
-                self.daemon.events.append(f"operator interface error: {type(exc).__name__}: {exc}")
+                self._error(exc)
             self._stop.wait(cfg.poll_interval_s)
+
+    def _error(self, exc: BaseException) -> None:
+        self.errors += 1
+        self.daemon.events.append(f"operator interface error: {type(exc).__name__}: {exc}")
 
     def _publish(self, name: str, doc: Mapping[str, Any]) -> None:
         self._pubs[name].put(json.dumps(doc))
@@ -343,7 +817,6 @@ class OperatorInterface:
                 f"state {tr.from_state.name} -> {tr.to_state.name}: {tr.reason}"
             )
 
-    # -- queries ------------------------------------------------------------------------
     def _reply(self, query: Any, answer: Answer, arguments: str = "") -> None:
         try:
             query.reply(query.key_expr, answer.to_json())
@@ -351,55 +824,19 @@ class OperatorInterface:
             query.drop()
         self.daemon.record_operator(answer.command, arguments, answer.accepted, answer.reason)
 
-    def _serve(self, now: float) -> None:
-        while True:
-            q = self._status_q.try_recv()
-            if q is None:
-                break
+    def _serve_status(self) -> None:
+        incoming = self._status_incoming
+        while incoming:
+            q, _ = incoming.popleft()
             try:
-                q.reply(q.key_expr, json.dumps(self.daemon.status(), default=str))
+                q.reply(q.key_expr, json.dumps(self.status(), default=str))
             finally:
                 q.drop()
-        while True:
-            q = self._cmd_q.try_recv()
-            if q is None:
-                break
-            self._command(q, now)
-
-    def _command(self, query: Any, now: float) -> None:
-        name = str(query.key_expr).rsplit("/", 1)[-1]
-        d = self.daemon
-        text = _payload_text(query)
-        try:
-            args = parse_arguments(text)
-        except ValueError as exc:
-            self._reply(query, Answer(name, False, f"bad payload: {exc}", d.state().name, {}))
-            return
-        if name in LOOP_COMMANDS:
-            if not d.loop_alive:
-                self._reply(
-                    query,
-                    Answer(name, False, "the control loop is not running", d.state().name, {}),
-                )
-                return
-            cmd = d.submit(LOOP_COMMANDS[name])
-            self._pending.append(_Pending(query, name, text, cmd, now + self.cfg.command_timeout_s))
-            return
-        if name == "ref":
-            answer = self._ref(args)
-        elif name == "record":
-            answer = self._record(args)
-        else:
-            answer = Answer(
-                name,
-                False,
-                f"unknown command {name!r}; known: {', '.join(COMMANDS)}",
-                d.state().name,
-                {},
-            )
-        self._reply(query, answer, text)
 
     def _answer_pending(self, now: float) -> None:
+        incoming = self._incoming
+        while incoming:
+            self._pending.append(incoming.popleft())
         if not self._pending:
             return
         keep: list[_Pending] = []
@@ -418,83 +855,15 @@ class OperatorInterface:
                     ),
                     p.arguments,
                 )
+                if not result.accepted:
+                    self._refusals.note(p.sender, p.name, result.reason)
             elif now >= p.deadline:
                 p.cmd.cancelled = True
+                why = f"no decision from the control loop within {self.cfg.command_timeout_s} s"
                 self._reply(
-                    p.query,
-                    Answer(
-                        p.name,
-                        False,
-                        f"no decision from the control loop within {self.cfg.command_timeout_s} s",
-                        self.daemon.state().name,
-                        {},
-                    ),
-                    p.arguments,
+                    p.query, Answer(p.name, False, why, self.daemon.state().name, {}), p.arguments
                 )
+                self._refusals.note(p.sender, p.name, why)
             else:
                 keep.append(p)
         self._pending = keep
-
-    def _ref(self, args: Mapping[str, Any]) -> Answer:
-        d = self.daemon
-        unknown = sorted(set(args) - {"y", "bridge", "relative"})
-        if unknown or "y" not in args:
-            return Answer(
-                "ref",
-                False,
-                'expected arguments {"y": metres, "bridge": '
-                '"f"|"r"|"both", "relative": false}'
-                + (f"; unknown: {', '.join(unknown)}" if unknown else ""),
-                d.state().name,
-                {},
-            )
-        ok, reason, new = check_reference(
-            self.cfg,
-            d.reference_target,
-            str(args.get("bridge", "both")),
-            args["y"],
-            bool(args.get("relative", False)),
-        )
-        if ok:
-            d.set_reference(*new)
-            state = d.state()
-            if state is not State.RUNNING:
-                reason += f" (state {state.name}: no torque until enabled)"
-        return Answer("ref", ok, reason, d.state().name, {"y_ref_f": new[0], "y_ref_r": new[1]})
-
-    def _record(self, args: Mapping[str, Any]) -> Answer:
-        d = self.daemon
-        rec = d.recorder
-        action = args.get("action")
-        state = d.state().name
-        if action == "start":
-            tag = args.get("tag")
-            if tag is not None and not isinstance(tag, str):
-                return Answer("record", False, f"tag must be a string, got {tag!r}", state, {})
-            try:
-                path = rec.start(tag=tag)
-            except RigError as exc:
-                return Answer("record", False, str(exc), state, {})
-            return Answer("record", True, f"recording to {path}", state, {"path": str(path)})
-        if action == "stop":
-            if not rec.recording:
-                st = rec.status()
-                why = f": {st.error}" if st.error else ""
-                return Answer(
-                    "record", False, f"not recording (recorder {st.state}{why})", state, {}
-                )
-            try:
-                st = rec.stop()
-            except OperationError as exc:
-                return Answer("record", False, str(exc), state, {})
-            return Answer(
-                "record",
-                st.state == "stopped",
-                f"recording {st.state}: {st.path}, {st.written} messages written, "
-                f"{st.dropped} dropped" + (f"; {st.error}" if st.error else ""),
-                state,
-                {"path": st.path},
-            )
-        return Answer(
-            "record", False, f"action must be 'start' or 'stop', got {action!r}", state, {}
-        )

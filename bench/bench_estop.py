@@ -60,8 +60,11 @@ def _session(endpoint: str) -> Any:
 
 def flood(endpoint: str, n: int, prefix: str = PREFIX, repeat: int = 1) -> dict[str, Any]:
     """Send ``n`` queries of :data:`FLOOD_MIX` without waiting, ``repeat`` times, then
-    collect every answer. Returns the counts and the wall times of the first send and
-    the last answer."""
+    collect every answer (each query names the flood's session id as its sender, as
+    :class:`rig.daemon.client.OperatorClient` does). Returns the counts and the wall
+    times of the first send and the last answer."""
+    import zenoh
+
     session = _session(endpoint)
     try:
         time.sleep(0.5)  # the link comes up
@@ -73,7 +76,10 @@ def flood(endpoint: str, n: int, prefix: str = PREFIX, repeat: int = 1) -> dict[
             handlers = []
             for k in range(n):
                 key, payload = FLOOD_MIX[k % len(FLOOD_MIX)]
-                handlers.append(session.get(f"{prefix}/{key}", payload=payload, timeout=30.0))
+                info = zenoh.SourceInfo(session.id, k + 1)  # as OperatorClient names itself
+                handlers.append(
+                    session.get(f"{prefix}/{key}", payload=payload, timeout=30.0, source_info=info)
+                )
             counts["sent"] += n
             for h in handlers:
                 got = False

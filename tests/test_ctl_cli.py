@@ -7,7 +7,9 @@ the shared machine, with its operator interface on a free loopback port.
 
 from __future__ import annotations
 
+import json
 import queue
+import re
 import signal
 import socket
 import subprocess
@@ -129,3 +131,38 @@ def test_run_refuses_a_bad_override() -> None:
                        text=True, timeout=30)
     assert r.returncode == 2
     assert "rate_hz" in r.stderr and "out of range" in r.stderr
+
+
+BENCH_ESTOP = Path(__file__).parents[1] / "bench" / "bench_estop.py"
+
+
+def test_estop_of_a_rig_run_process_during_a_flood_from_another(daemon: DaemonProcess) -> None:
+    from roller_rig.rig.daemon.client import OperatorClient
+    from roller_rig.rig.daemon.config import OperatorConfig
+
+    flood = subprocess.Popen(
+        [sys.executable, str(BENCH_ESTOP), "flood", daemon.endpoint, "10000", "1"],
+        stdout=subprocess.PIPE, text=True,
+    )
+    try:
+        assert flood.stdout is not None
+        assert "flooding" in flood.stdout.readline()
+        first = daemon.wait_for("refused", 30)  # the flood has reached the daemon
+        with OperatorClient(OperatorConfig(), (daemon.endpoint,)) as client:
+            t0 = time.monotonic()
+            a = client.command("estop")
+            answered = time.monotonic() - t0
+            flooding = flood.poll() is None
+        out, _ = flood.communicate(timeout=120)
+    finally:
+        if flood.poll() is None:
+            flood.kill()
+            flood.wait(10)
+    result = json.loads(out.strip().splitlines()[-1])
+    assert a["accepted"] and a["state"] == "ESTOP", a
+    assert answered < 0.5, f"estop answered after {answered:.3f} s"
+    assert flooding, "the flood ended before the estop: no flood to test against"
+    assert result["no_answer"] == 0 and result["refused"] > 9_000, result
+    daemon.wait_for("DISABLED -> ESTOP: estop requested by the operator", 10)
+    # refusals are logged with their sender (the flood's zenoh session id)
+    assert re.search(r"refused \S+ from [0-9a-f]{16,32}: ", first), first

@@ -8,7 +8,10 @@ machine is; the operator side talks to it over zenoh on a free loopback port.
 from __future__ import annotations
 
 import collections
+import json
 import socket
+import subprocess
+import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -18,7 +21,7 @@ from typing import Any
 import pytest
 from test_daemon import FakePlant, make_config
 
-from roller_rig.drivers.zenoh_session import ZenohSessionConfig
+from roller_rig.drivers.zenoh_session import ZenohSessionConfig, closing_session
 from roller_rig.rig.daemon.channels import LoopSummary, Operator
 from roller_rig.rig.daemon.client import OperatorClient
 from roller_rig.rig.daemon.config import OperatorConfig
@@ -38,6 +41,7 @@ def free_port() -> int:
 class Live:
     def __init__(self, tmp_path: Path, *extra: str) -> None:
         self.port = free_port()
+        self.cfg_dir = tmp_path
         self.cfg = make_config(
             tmp_path,
             "loop.rate_hz=100.0",
@@ -261,3 +265,148 @@ def test_no_daemon_is_a_clear_error() -> None:
         OperationError, match=r"no rig daemon answering on rig/daemon/alive within 0\.3 s"
     ):
         client.command("enable", wait_s=0.3)
+
+
+BENCH_ESTOP = Path(__file__).parents[1] / "bench" / "bench_estop.py"
+
+
+def start_flood(endpoint: str, n: int) -> subprocess.Popen[str]:
+    """A flood process (bench/bench_estop.py flood): ``n`` commands without waiting."""
+    proc = subprocess.Popen([sys.executable, str(BENCH_ESTOP), "flood", endpoint, str(n), "1"],
+                            stdout=subprocess.PIPE, text=True)
+    assert proc.stdout is not None
+    line = proc.stdout.readline()
+    assert "flooding" in line, line
+    return proc
+
+
+def flood_result(proc: subprocess.Popen[str]) -> dict[str, Any]:
+    out, _ = proc.communicate(timeout=120)
+    doc: dict[str, Any] = json.loads(out.strip().splitlines()[-1])
+    return doc
+
+
+def raw_get(session: Any, key: str, payload: bytes | str = b"") -> list[dict[str, Any]]:
+    docs = []
+    for reply in session.get(key, payload=payload, timeout=5.0):
+        assert reply.ok is not None, reply.err.payload.to_string()
+        docs.append(json.loads(reply.ok.payload.to_string()))
+    return docs
+
+
+def test_every_malformed_input_gets_a_refusal_naming_the_problem(live: Live) -> None:
+    # a plain zenoh session, knowing only the key expressions: no source info, no client
+    live.wait_state("READY")
+    with closing_session(ZenohSessionConfig(connect=(f"tcp/127.0.0.1:{live.port}",))) as s:
+        time.sleep(0.3)
+        p = "rig/daemon/cmd/"
+        cases = [
+            ("ref", "[" * 100_000, "over the limit of 1024 bytes"),
+            ("ref", "[" * 600, "nested deeper than 4 levels"),
+            ("ref", '{"y": ' + "1" * 400 + "}", "more than 32 digits"),
+            ("ref", '{"y": 0.001, "relative": "false"}', "relative must be JSON true or false"),
+            ("record", '{"action": "start", "tag": "' + "t" * 300 + '"}',
+             "tag of 300 characters is over the limit of 64"),
+            ("record", '{"action": "start", "tag": "x\\n"}', "may hold only A-Z a-z 0-9 _ . -"),
+            ("enable", "not json", "not valid JSON"),
+            ("launch", "", "unknown command 'launch'"),
+            ("*", "", "a command needs its own key"),
+        ]
+        for name, payload, why in cases:
+            docs = raw_get(s, p + name, payload)
+            assert len(docs) == 1, (name, docs)
+            assert docs[0]["accepted"] is False and why in docs[0]["reason"], (name, docs)
+        assert live.daemon.state().name == "READY"  # nothing was done
+        assert live.daemon.reference_target == (0.0, 0.0)
+        assert not any(p.name.endswith(".mcap") and "t" * 300 in p.name
+                       for p in (live.cfg_dir / "rec").iterdir())
+    assert any("refused ref from anonymous: bad payload" in e for e in live.daemon.events)
+
+
+def test_the_rate_limit_refuses_a_sender_and_never_the_estop(tmp_path: Path) -> None:
+    lv = Live(tmp_path, "operator.rate_limit_per_s=1.0", "operator.rate_limit_burst=3")
+    try:
+        assert lv.client is not None
+        lv.wait_state("READY")
+        answers = [lv.cmd("ref", y=0.0) for _ in range(5)]
+        assert [a["accepted"] for a in answers[:3]] == [True] * 3
+        refused = [a for a in answers[3:] if not a["accepted"]]
+        assert refused and refused[0]["reason"].startswith("rate limit: more than 3 commands")
+        sender = str(lv.client.session.zid())
+        assert sender in refused[0]["reason"]
+        assert wait_for(lambda: any(e.startswith(f"refused ref from {sender}: rate limit")
+                                    for e in lv.daemon.events))
+        for _ in range(5):  # estop has no bucket
+            a = lv.cmd("estop")
+            assert a["accepted"] and a["state"] == "ESTOP", a
+    finally:
+        lv.close()
+
+
+def test_estop_during_a_flood_of_10000_commands(tmp_path: Path) -> None:
+    lv = Live(tmp_path)
+    try:
+        assert lv.client is not None
+        lv.wait_state("READY")
+        assert lv.cmd("enable")["accepted"]
+        lv.wait_state("RUNNING")
+        moves: list[dict[str, Any]] = []
+        sub = lv.client.subscribe("events/transition", moves.append)
+        flood = start_flood(f"tcp/127.0.0.1:{lv.port}", 10_000)
+        # the flood has reached the daemon (its refusals are being logged)
+        assert wait_for(lambda: any("refused" in e for e in lv.daemon.events), 30.0)
+        t0 = time.monotonic()
+        a = lv.client.command("estop")
+        answered = time.monotonic() - t0
+        flooding = flood.poll() is None
+        state = lv.daemon.state().name
+        result = flood_result(flood)
+        assert a["accepted"] and a["state"] == "ESTOP", a
+        assert state == "ESTOP"
+        assert answered < 0.5, f"estop answered after {answered:.3f} s"
+        assert flooding, "the flood ended before the estop: no flood to test against"
+        assert result["sent"] == 10_000 and result["no_answer"] == 0, result
+        assert result["refused"] > 9_000, result  # the rate limit, the payload limits
+        # the flood's own resets and enables could not undo the estop at once: none
+        # took the rig out of ESTOP within the reset hold (operator.estop_reset_hold_s)
+        assert wait_for(lambda: any(m["to_state"] == "ESTOP" for m in moves))
+        sub.undeclare()
+        i = next(k for k, m in enumerate(moves) if m["to_state"] == "ESTOP")
+        assert moves[i - 1]["to_state"] == "RUNNING" if i else True
+        after = moves[i + 1:]
+        if after:
+            assert after[0]["t_ns"] - moves[i]["t_ns"] >= 0.9e9, moves[i:]
+    finally:
+        lv.close()
+
+
+def test_estop_during_the_record_stop_of_a_large_recording(tmp_path: Path) -> None:
+    lv = Live(tmp_path, "recorder.queue_capacity=4000000")
+    try:
+        assert lv.client is not None
+        lv.wait_state("READY")
+        assert lv.cmd("enable")["accepted"]
+        lv.wait_state("RUNNING")
+        d = lv.daemon
+        row = Operator.row("preload", "{}", True, "x" * 60)
+        for k in range(300_000):  # a large backlog: the stop must write all of it
+            d.recorder.push(d.ch.operator, k, row)
+        t0 = time.monotonic()
+        a = lv.cmd("record", action="stop")
+        assert a["accepted"] and a["status"] == "stopping", a
+        assert time.monotonic() - t0 < 0.5
+        time.sleep(0.05)
+        t1 = time.monotonic()
+        e = lv.cmd("estop")
+        answered = time.monotonic() - t1
+        still_stopping = d.recorder.status().state == "recording"
+        assert e["accepted"] and e["state"] == "ESTOP", e
+        assert d.state().name == "ESTOP"
+        assert answered < 0.5, f"estop answered after {answered:.3f} s"
+        assert still_stopping, "the stop finished before the estop: no stop to test against"
+        out = lv.record_outcome(120.0)
+        assert out["action"] == "stop" and out["accepted"], out
+        info = logread.read_info(a["path"])
+        assert {c.topic: c.count for c in info.channels}[Operator.topic] >= 300_000
+    finally:
+        lv.close()

@@ -100,6 +100,9 @@ class OperatorConfig:
     rate_limit_senders: senders with a bucket of their own; beyond, new senders share one.
     max_waiting: loop commands (and, separately, status queries) waiting for an answer;
         more are refused as busy.
+    estop_reset_hold_s: a reset sent this soon after an estop request is refused, so a
+        reset (or a script's reset-enable) in flight when the estop was pressed cannot
+        undo it [s].
     zenoh: the operator interface's own zenoh session.
     """
 
@@ -120,6 +123,7 @@ class OperatorConfig:
     rate_limit_burst: int = bounded(ge=1, le=100_000, default=40)
     rate_limit_senders: int = bounded(ge=1, le=100_000, default=256)
     max_waiting: int = bounded(ge=1, le=100_000, default=64)
+    estop_reset_hold_s: float = bounded(ge=0.0, le=60.0, unit="s", default=1.0)
     zenoh: ZenohSessionConfig = dataclasses.field(
         default_factory=lambda: ZenohSessionConfig(listen=("tcp/127.0.0.1:7470",))
     )

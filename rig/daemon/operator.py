@@ -362,6 +362,8 @@ class OperatorInterface:
         self._recorder_state = ""
         self.errors = 0
         """Exceptions caught in the operator's threads and callbacks (each also an event)."""
+        self.last_estop = -math.inf
+        """time.monotonic() of the newest estop request (resets are held off after it)."""
         self.stop_latencies: collections.deque[float] = collections.deque(maxlen=10_000)
         """Seconds from a stop query's arrival in its callback to its answer being sent,
         newest last (benchmarks, tests)."""
@@ -469,6 +471,8 @@ class OperatorInterface:
                 query.drop()  # a wildcard query: answered once, by the command queryable
                 return
             before = slot.ask()
+            if name == "estop":
+                self.last_estop = time.monotonic()
             arrived = time.perf_counter()
             sender = query_sender(query)
             if not d.loop_alive:
@@ -614,6 +618,16 @@ class OperatorInterface:
             query.drop()
             return
         if name in QUEUED_COMMANDS:
+            hold = self.cfg.estop_reset_hold_s
+            since = time.monotonic() - self.last_estop
+            if name == "reset" and since < hold:
+                self._refuse(
+                    query, name,
+                    f"reset refused {since:.3f} s after an estop request: resets are held "
+                    f"off for {hold:g} s after one (operator.estop_reset_hold_s)",
+                    sender, text,
+                )
+                return
             if not d.loop_alive:
                 self._refuse(query, name, "the control loop is not running", sender, text)
                 return

@@ -42,7 +42,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         p.add_argument("y", type=float, metavar="Y", help="metres, e.g. 0.002")
         p.add_argument("--bridge", choices=("f", "r", "both"), default="both",
                        help="which axle bridge (default both)")
-    rec = sub.add_parser("record", help="start or stop an MCAP recording")
+    rec = sub.add_parser("record", help="start or stop an MCAP recording (answered at once: "
+                                        "'starting'/'stopping'; `status` shows the outcome)")
     rec.add_argument("record_action", choices=("start", "stop"), metavar="start|stop")
     rec.add_argument("--tag", help="tag in the file name (start only)")
 
@@ -75,6 +76,10 @@ def _print_status(doc: dict[str, Any]) -> None:
     print(f"recorder:   {rec.get('state')} {rec.get('path', '')} written {rec.get('written')}"
           f" dropped {rec.get('dropped')}" + (f" error: {rec['error']}" if rec.get("error")
                                                else ""))
+    act = doc.get("record_action")
+    if act:
+        how = ("done" if act.get("accepted") else "failed") if act.get("done") else "running"
+        print(f"record {act.get('action')}: {how}: {act.get('result')}")
     bus = doc.get("bus")
     if bus:
         print(f"bus:        e2e errors {bus['e2e_errors']}, bus-off {bus['bus_off']}, "

@@ -11,15 +11,20 @@ the emergency stop wait:
   cycle before its command queue. A thread of their own ("rig-stop") answers them
   once the loop has decided (the slot's decision count advanced), at most
   ``command_timeout_s`` later.
-* Every other command arrives on ``P/cmd/**`` into a channel of
-  :data:`COMMAND_BACKLOG` queries that one thread ("rig-commands") serves, doing only
-  bounded work per query: the sender's rate limit, the payload limits and the parse
-  (rig/daemon/commands.py), then either an answer at once (``ref``, refusals), a queued
-  loop command (enable, disable, reset: answered by the operator thread when the loop
-  has decided), or a recording action handed to the recording worker ("rig-record":
-  Recorder.start and Recorder.stop do file I/O and join threads, so they never run on
-  a zenoh or operator thread; the answer says "starting"/"stopping" and the status
-  shows the outcome).
+* Every other command arrives on ``P/cmd/**``, whose callback also runs on the network
+  thread and only queues the query (up to :data:`COMMAND_BACKLOG`) for one thread
+  ("rig-commands"). It lets a stop's key go at once: a stop's query reaches this
+  queryable too, and a ``get`` with the default consolidation holds the stop's answer
+  until every queryable it reached has finished with it (measured: behind a flood of
+  10 000 commands in a channel, estop answers took 184 ms median, 1.6 s p99, though
+  the loop had decided within 1.2 ms). "rig-commands" does bounded work per query:
+  the sender's rate limit, the payload limits and the parse (rig/daemon/commands.py),
+  then either an answer at once (``ref``, refusals), a queued loop command (enable,
+  disable, reset: answered by the operator thread when the loop has decided), or a
+  recording action handed to the recording worker ("rig-record": Recorder.start and
+  Recorder.stop do file I/O and join threads, so they never run on a zenoh or
+  operator thread; the answer says "starting"/"stopping" and the status shows the
+  outcome).
 * ``P/status`` queries are rate-limited in their callback and served by the operator
   thread ("rig-operator"), which also answers queued loop commands and publishes
   telemetry, heartbeat and events.
@@ -60,7 +65,7 @@ from collections.abc import Mapping
 from dataclasses import asdict, dataclass
 from typing import Any
 
-from zenoh.handlers import Callback, FifoChannel
+from zenoh.handlers import Callback
 
 from roller_rig.drivers.zenoh_session import open_session
 from roller_rig.rig.daemon.commands import (
@@ -91,8 +96,8 @@ LOOP_COMMANDS: Mapping[str, Request] = {
 }
 """Commands the loop decides (through the safety state machine)."""
 COMMAND_BACKLOG = 16384
-"""Queries the command queryable's channel holds for the "rig-commands" thread; when it
-is full, zenoh stops reading the link the queries come from (that sender's link only)."""
+"""Command queries waiting for the "rig-commands" thread; more are refused as busy at
+once (on zenoh's network thread)."""
 ANONYMOUS = "anonymous"
 """The sender of a query that carries no source info."""
 
@@ -348,6 +353,9 @@ class OperatorInterface:
         self._incoming: collections.deque[_Pending] = collections.deque()
         """Loop commands handed from the command callback to the operator thread."""
         self._pending: list[_Pending] = []
+        self._cmd_incoming: collections.deque[Any] = collections.deque()
+        """Command queries from the network thread to "rig-commands"."""
+        self._cmd_wake = threading.Event()
         self._stop_incoming: collections.deque[_StopWait] = collections.deque()
         self._stop_wake = threading.Event()
         self._status_incoming: collections.deque[tuple[Any, str]] = collections.deque()
@@ -389,8 +397,11 @@ class OperatorInterface:
                         key, Callback(self._stop_callback(key, name, slot), indirect=False)
                     )
                 )
-            self._cmd_q = s.declare_queryable(cfg.key("cmd/**"), FifoChannel(COMMAND_BACKLOG))
-            self._decls.append(self._cmd_q)
+            self._decls.append(
+                s.declare_queryable(
+                    cfg.key("cmd/**"), Callback(self._on_command_arrival, indirect=False)
+                )
+            )
             self._decls.append(s.declare_queryable(cfg.key("status"), Callback(self._on_status)))
             for name in (
                 "telemetry/state",
@@ -431,6 +442,7 @@ class OperatorInterface:
             self._decls.clear()
         self._stop.set()
         self._stop_wake.set()
+        self._cmd_wake.set()
         for t in self._threads:
             t.join(5.0)
         self._threads.clear()
@@ -541,14 +553,37 @@ class OperatorInterface:
             incoming.append(w)  # answered by close()
 
     # -- commands (the "rig-commands" thread) ----------------------------------------------
-    def _serve_commands(self) -> None:
-        handler = self._cmd_q.handler
-        while not self._stop.is_set():
-            try:
-                q = handler.recv()
-            except Exception:  # the queryable was undeclared: closing
+    def _on_command_arrival(self, query: Any) -> None:
+        """zenoh's network thread: a stop's key is let go at once (its own queryable
+        answers it; the default consolidation of a get holds the stop's answer until
+        every queryable it reached has finished with it), everything else is queued."""
+        try:
+            if str(query.key_expr) in self._stop_keys:
+                query.drop()
                 return
-            self._on_command(q)
+            if len(self._cmd_incoming) >= COMMAND_BACKLOG:
+                self._reply_status_refusal(
+                    query, f"busy: {COMMAND_BACKLOG} commands waiting to be read"
+                )
+                return
+            self._cmd_incoming.append(query)
+            self._cmd_wake.set()
+        except Exception as exc:
+            self._error(exc)
+            query.drop()
+
+    def _serve_commands(self) -> None:
+        incoming = self._cmd_incoming
+        wake = self._cmd_wake
+        while not self._stop.is_set():
+            wake.clear()
+            if not incoming:
+                wake.wait(0.1)
+                continue
+            while incoming and not self._stop.is_set():
+                self._on_command(incoming.popleft())
+        while incoming:
+            incoming.popleft().drop()
 
     def _on_command(self, query: Any) -> None:
         try:

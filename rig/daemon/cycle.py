@@ -6,10 +6,12 @@
 * ``read(t, dt)``: the drivers take the newest frames in (every raw frame in is pushed
   to the recorder through the driver's frame tap);
 * ``update(t, dt)``: the operator's newest command and reference are taken from their
-  lock-free handoffs, the watchdog inputs are read from the drivers, the safety machine
-  steps, the controller steps (enabled and torque limit from the safety output), and the
-  cycle's records are pushed to the recorder as tuples built by the channel
-  catalogue's row builders (rig/daemon/channels.py; ``Recorder.push`` never blocks);
+  lock-free handoffs (the estop slot first, then the quickstop slot, then the command
+  queue: :class:`StopSlot`, :class:`LoopCommand`), the watchdog inputs are read from
+  the drivers, the safety machine steps, the controller steps (enabled and torque
+  limit from the safety output), and the cycle's records are pushed to the recorder
+  as tuples built by the channel catalogue's row builders (rig/daemon/channels.py;
+  ``Recorder.push`` never blocks);
 * ``write(t, dt)``: the torque command (zero unless the safety state lets the controller
   act) and the heartbeat go out.
 

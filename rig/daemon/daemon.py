@@ -7,9 +7,11 @@ the MCAP recorder with the channels of the catalogue (rig/daemon/channels.py) an
 fixed-rate loop (:class:`rig.runtime.loop.Loop`) that runs the cycle on its own thread.
 
 Everything else runs beside the loop: the operator interface (rig/daemon/operator.py)
-hands commands in through :meth:`Daemon.submit` (a ``collections.deque``:
-``append``/``popleft`` are atomic in CPython) and :meth:`Daemon.set_reference` (a
-single-slot latest value), and reads the loop's newest outputs from the cycle's plain
+hands an estop or a quickstop in through :meth:`Daemon.request_stop` (a stop slot the
+loop reads first every cycle, no lock, no queue), other commands through
+:meth:`Daemon.submit` (a ``collections.deque``: ``append``/``popleft`` are atomic in
+CPython) and the reference through :meth:`Daemon.set_reference` (a single-slot latest
+value), and reads the loop's newest outputs from the cycle's plain
 attributes, each an immutable object replaced once per cycle. State transitions come
 back as data in :attr:`Daemon.transitions` for the telemetry thread to publish; the
 loop never logs them.
@@ -54,7 +56,7 @@ class Daemon:
 
     :meth:`start` brings it up, :meth:`stop` brings it down with zero torque; both are
     called from the main thread. Others talk to the running loop only through
-    :meth:`submit`, :meth:`set_reference` and the read-only views.
+    :meth:`request_stop`, :meth:`submit`, :meth:`set_reference` and the read-only views.
     """
 
     def __init__(

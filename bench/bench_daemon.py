@@ -232,10 +232,10 @@ def bench_latency(duration: float, rate: float, rec_dir: Path, transport: str,
     channel = f"bench{uuid.uuid4().hex[:8]}"
     over = [f"bus.interface=\"{transport}\"", f"bus.channel=\"{channel}\"",
             f"recorder.directory=\"{rec_dir}\"", f"loop.rate_hz={rate}",
-            f"controller.f_s={rate}", f"operator.zenoh.listen=[\"tcp/127.0.0.1:{_free_port()}\"]",
+            f"controller.f_s={rate}", f"operator.zenoh.listen=[\"tls/127.0.0.1:{_free_port()}\"]",
             *rt]
     if transport == "zenoh":
-        over.append(f"bus.zenoh.listen=[\"tcp/127.0.0.1:{_free_port()}\"]")
+        over.append(f"bus.zenoh.listen=[\"tls/127.0.0.1:{_free_port()}\"]")
     cfg = load_rig_config(overrides=over)
     plant_if: PlantCanInterface | None = None
     proc: Any = None

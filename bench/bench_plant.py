@@ -169,7 +169,7 @@ def main(argv: list[str] | None = None) -> int:
             {
                 "interface": "zenoh",
                 "channel": channel,
-                "zenoh": {"listen": [f"tcp/127.0.0.1:{_free_port()}"]},
+                "zenoh": {"listen": [f"tls/127.0.0.1:{_free_port()}"]},
             },
             "bench [bus]",
         )

@@ -79,8 +79,9 @@ class BusConfig:
         return config_file(self.dbc, DEFAULT_BUS_TOML, "[bus] dbc")
 
     def for_plant(self) -> BusConfig:
-        """The plant simulator's side of the same bus: zenoh endpoints mirrored."""
-        return dataclasses.replace(self, zenoh=self.zenoh.mirrored())
+        """The plant simulator's side of the same bus: zenoh endpoints mirrored, role
+        "gateway"."""
+        return dataclasses.replace(self, zenoh=self.zenoh.mirrored("gateway"))
 
 
 def bus_config_from_table(table: Any, source: Path, where: str) -> BusConfig:

@@ -49,7 +49,7 @@ import can
 import can.typechecking
 import zenoh
 
-from roller_rig.drivers.zenoh_session import ZenohSessionConfig, open_session
+from roller_rig.drivers.zenoh_session import Grant, ZenohSessionConfig, open_session
 from roller_rig.rig.errors import RigError
 
 KEY_PREFIX = "rig/can"
@@ -65,6 +65,20 @@ F_ERROR = 0x04
 F_FD = 0x08
 F_BRS = 0x10
 F_ESI = 0x20
+BUS_PEERS = {"daemon": ("gateway",), "gateway": ("daemon",)}
+"""Bus access control: the remote role each bus role exchanges frames with. The
+controller (daemon) and the plant side (gateway: the plant simulator or a real CAN
+gateway) grant each other put and subscribe on the channel's keys; any other remote
+peer, and a bus session of any other role, gets nothing."""
+
+
+def bus_grants(channel: str, role: str) -> tuple[Grant, ...]:
+    """The access-control grants of a bus session of ``role`` on ``channel``."""
+    peers = BUS_PEERS.get(role, ())
+    if not peers:
+        return ()
+    keys = (f"{KEY_PREFIX}/{channel}/**", f"{BATCH_PREFIX}/{channel}")
+    return (Grant(peers, ("put", "declare_subscriber"), keys),)
 
 
 def frame_key(channel: str, arbitration_id: int, extended: bool, error: bool = False) -> str:
@@ -165,7 +179,10 @@ class ZenohBus(can.BusABC):
     session: an open zenoh session to use (not closed by :meth:`shutdown`); otherwise
     a session is opened from ``zenoh_config`` (a :class:`ZenohSessionConfig`) or from
     the keyword arguments ``mode``, ``listen``, ``connect``, ``multicast_scouting``,
-    ``gossip_scouting``, and closed by :meth:`shutdown`.
+    ``gossip_scouting``, ``security``, ``keys``, ``role`` (of
+    :class:`ZenohSessionConfig`), and closed by :meth:`shutdown`. An opened session
+    enforces :func:`bus_grants` (with security "mtls": only the peer role may exchange
+    frames with it).
     fd: announce CAN FD (``protocol``); frames keep their own FD flag either way.
     rx_queue_size: capacity of the receive ring channel [frames].
     """
@@ -184,6 +201,9 @@ class ZenohBus(can.BusABC):
         connect: Any = None,
         multicast_scouting: bool = False,
         gossip_scouting: bool = False,
+        security: str = "mtls",
+        keys: str = "",
+        role: str = "daemon",
         **kwargs: object,
     ) -> None:
         self.channel = str(channel or "rig0")
@@ -214,11 +234,16 @@ class ZenohBus(can.BusABC):
                         connect=_as_tuple(connect, "connect"),
                         multicast_scouting=bool(multicast_scouting),
                         gossip_scouting=bool(gossip_scouting),
+                        security=security,
+                        keys=keys,
+                        role=role,
                     )
                 except RigError as exc:
                     raise can.CanInitializationError(str(exc)) from exc
             try:
-                session = open_session(zenoh_config)
+                session = open_session(
+                    zenoh_config, bus_grants(self.channel, zenoh_config.role)
+                )
             except RigError as exc:
                 raise can.CanInitializationError(str(exc)) from exc
         self._session = session

@@ -32,7 +32,7 @@ def free_port() -> int:
 class DaemonProcess:
     def __init__(self, tmp_path: Path) -> None:
         self.port = free_port()
-        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        self.endpoint = f"tls/127.0.0.1:{self.port}"
         self.rec_dir = tmp_path / "rec"
         self.proc = subprocess.Popen(
             [RIG, "run",
@@ -117,7 +117,7 @@ def test_ctl_against_a_running_daemon_and_sigterm(daemon: DaemonProcess) -> None
 def test_ctl_without_a_daemon_is_a_clear_error() -> None:
     port = free_port()
     t0 = time.monotonic()
-    r = subprocess.run([RIG, "ctl", "--connect", f"tcp/127.0.0.1:{port}", "enable"],
+    r = subprocess.run([RIG, "ctl", "--connect", f"tls/127.0.0.1:{port}", "enable"],
                        capture_output=True, text=True, timeout=30)
     assert r.returncode == 2
     assert "error: no rig daemon answering on rig/daemon/alive within 2 s" in r.stderr

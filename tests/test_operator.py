@@ -42,7 +42,7 @@ class Live:
             tmp_path,
             "loop.rate_hz=100.0",
             "controller.f_s=100.0",
-            f"operator.zenoh.listen=[\"tcp/127.0.0.1:{self.port}\"]",
+            f"operator.zenoh.listen=[\"tls/127.0.0.1:{self.port}\"]",
             "operator.telemetry_rate_hz=50.0",
             "operator.loop_stats_period_s=0.2",
             *extra,
@@ -237,7 +237,7 @@ def test_a_command_the_loop_never_takes_times_out(tmp_path: Path) -> None:
 
 
 def test_no_daemon_is_a_clear_error() -> None:
-    cfg = OperatorConfig(zenoh=ZenohSessionConfig(listen=(f"tcp/127.0.0.1:{free_port()}",)))
+    cfg = OperatorConfig(zenoh=ZenohSessionConfig(listen=(f"tls/127.0.0.1:{free_port()}",)))
     with OperatorClient(cfg) as client, pytest.raises(
         OperationError, match=r"no rig daemon answering on rig/daemon/alive within 0\.3 s"
     ):

@@ -290,7 +290,7 @@ def test_installed_daemon_runs_the_units_command(installed: Installed, tmp_path:
         "--set", "loop.rate_hz=100.0", "--set", "controller.f_s=100.0",
         "--set", "loop.sched_fifo_priority=0", "--set", "loop.cpu_affinity=[]",
         "--set", "loop.mlockall=false",
-        "--set", f'operator.zenoh.listen=["tcp/127.0.0.1:{port}"]',
+        "--set", f'operator.zenoh.listen=["tls/127.0.0.1:{port}"]',
         "--duration", "1",
     ]
     r = run(argv, cwd=workdir, timeout=120.0)

@@ -43,6 +43,7 @@ from roller_rig.rig.signals import TorqueCommand
 from roller_rig.rig.sim.faults import (
     Fault,
     FaultKind,
+    commander_grants,
     fault_from_json,
     fault_key,
     fault_to_json,
@@ -871,13 +872,13 @@ def test_real_loop_recording_has_loop_times_and_the_lost_periods(tmp_path: Path)
 def test_fault_commands_and_status_over_zenoh() -> None:
     port = _free_port()
     setup = _setup(
-        "plant_sim.command.enabled=true", f'plant_sim.command.zenoh.listen=["tcp/127.0.0.1:{port}"]'
+        "plant_sim.command.enabled=true", f'plant_sim.command.zenoh.listen=["tls/127.0.0.1:{port}"]'
     )
     r = Rig(setup)
     ch = setup.bus.channel
     try:
-        client = ZenohSessionConfig(connect=(f"tcp/127.0.0.1:{port}",))
-        with closing_session(client) as session:
+        client = ZenohSessionConfig(connect=(f"tls/127.0.0.1:{port}",), role="fault")
+        with closing_session(client, commander_grants(ch)) as session:
             deadline = time.monotonic() + 10.0
             answer = None
             while answer is None and time.monotonic() < deadline:

@@ -51,12 +51,13 @@ def _recv_id(bus: can.BusABC, arb: int, timeout: float) -> can.Message | None:
 def two_buses() -> Iterator[tuple[can.BusABC, can.BusABC]]:
     port = _free_port()
     channel = f"t{uuid.uuid4().hex[:8]}"
-    a = can.Bus(interface="zenoh", channel=channel, listen=[f"tcp/127.0.0.1:{port}"])
+    a = can.Bus(interface="zenoh", channel=channel, listen=[f"tls/127.0.0.1:{port}"])
     try:
         b = can.Bus(
             interface="zenoh",
             channel=channel,
-            connect=[f"tcp/127.0.0.1:{port}"],
+            connect=[f"tls/127.0.0.1:{port}"],
+            role="gateway",
             can_filters=[{"can_id": 0x100, "can_mask": 0x7F0, "extended": False}],
         )
         try:
@@ -204,7 +205,7 @@ def test_bad_channel_and_endpoint_are_refused() -> None:
 
 def _echo_child(endpoint: str, channel: str, ready: Any, done: Any) -> None:
     """Child process: echo frame 0x100 back as 0x101 until 0x7FF arrives."""
-    bus = can.Bus(interface="zenoh", channel=channel, connect=[endpoint])
+    bus = can.Bus(interface="zenoh", channel=channel, connect=[endpoint], role="gateway")
     try:
         ready.set()
         deadline = time.monotonic() + 20.0
@@ -224,7 +225,7 @@ def _echo_child(endpoint: str, channel: str, ready: Any, done: Any) -> None:
 def test_two_processes_exchange_frames() -> None:
     ctx = multiprocessing.get_context("spawn")
     port = _free_port()
-    endpoint = f"tcp/127.0.0.1:{port}"
+    endpoint = f"tls/127.0.0.1:{port}"
     channel = f"p{uuid.uuid4().hex[:8]}"
     ready, done = ctx.Event(), ctx.Event()
     bus = can.Bus(interface="zenoh", channel=channel, listen=[endpoint])
@@ -266,7 +267,7 @@ def test_rig_and_plant_interfaces_over_zenoh() -> None:
     table = {
         "interface": "zenoh",
         "channel": f"r{uuid.uuid4().hex[:8]}",
-        "zenoh": {"listen": [f"tcp/127.0.0.1:{port}"]},
+        "zenoh": {"listen": [f"tls/127.0.0.1:{port}"]},
     }
     cfg = from_table(BusConfig, table, "test [bus]")
     rig = RigCanInterface(cfg)
@@ -321,6 +322,8 @@ def test_session_config_sets_the_transmit_queue_and_the_drop_wait() -> None:
     )
     assert q["size"]["data_high"] == 8 and q["size"]["data"] == 8
     assert q["congestion_control"]["drop"]["wait_before_drop"] == 100
-    assert ZenohSessionConfig().mirrored().tx_queue_size == ZenohSessionConfig().tx_queue_size
+    mirrored = ZenohSessionConfig().mirrored("gateway")
+    assert mirrored.tx_queue_size == ZenohSessionConfig().tx_queue_size
+    assert mirrored.role == "gateway"
     with pytest.raises(ConfigError, match="tx_queue_size"):
         from_table(ZenohSessionConfig, {"tx_queue_size": 0}, "t")

@@ -32,7 +32,7 @@ from roller_rig.rig.errors import ConfigError
 from roller_rig.rig.runtime.loop import Loop
 from roller_rig.rig.runtime.rt import LoopConfig
 from roller_rig.rig.signals import LateralReference, TorqueCommand
-from roller_rig.rig.sim.faults import Fault, FaultKind, send_fault
+from roller_rig.rig.sim.faults import Fault, FaultKind, commander_grants, send_fault
 
 STEP = 0.002
 """The reference step [m] (the paper's Figures 8 and 9)."""
@@ -119,7 +119,7 @@ def test_two_process_closed_loop_tracks_a_2mm_step() -> None:
         {
             "interface": "zenoh",
             "channel": channel,
-            "zenoh": {"listen": [f"tcp/127.0.0.1:{bus_port}"]},
+            "zenoh": {"listen": [f"tls/127.0.0.1:{bus_port}"]},
         },
         "test [bus]",
     )
@@ -138,9 +138,11 @@ def test_two_process_closed_loop_tracks_a_2mm_step() -> None:
             "--set",
             f'bus.channel="{channel}"',
             "--set",
-            f'bus.zenoh.listen=["tcp/127.0.0.1:{bus_port}"]',
+            f'bus.zenoh.listen=["tls/127.0.0.1:{bus_port}"]',
             "--set",
-            f'plant_sim.command.zenoh.listen=["tcp/127.0.0.1:{cmd_port}"]',
+            "plant_sim.command.enabled=true",
+            "--set",
+            f'plant_sim.command.zenoh.listen=["tls/127.0.0.1:{cmd_port}"]',
             "--set",
             f"loop.spin_s={SPIN_S}",
         ],
@@ -173,7 +175,8 @@ def test_two_process_closed_loop_tracks_a_2mm_step() -> None:
         assert finished, f"no step response recorded (laser seen: {iface.laser is not None})"
 
         # a fault over the plant's zenoh command session shows at the controller
-        with closing_session(ZenohSessionConfig(connect=(f"tcp/127.0.0.1:{cmd_port}",))) as s:
+        commander = ZenohSessionConfig(connect=(f"tls/127.0.0.1:{cmd_port}",), role="fault")
+        with closing_session(commander, commander_grants(channel)) as s:
             deadline = time.monotonic() + 10.0
             answer = None
             while answer is None and time.monotonic() < deadline:

@@ -24,7 +24,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--set", action="append", default=[], metavar="operator.KEY=VALUE",
                         help="override an [operator] value (repeatable)")
     parser.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
-                        help="zenoh endpoint of the daemon, e.g. tcp/127.0.0.1:7470 "
+                        help="zenoh endpoint of the daemon, e.g. tls/127.0.0.1:7470 "
                              "(default: the daemon's listen endpoints from the config)")
     parser.add_argument("--wait", type=float, default=2.0, metavar="S",
                         help="how long to wait for a daemon to answer [s] (default 2)")

@@ -47,7 +47,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     bus.add_argument("--channel", help="bus channel, e.g. vcan0 or the zenoh channel name")
     bus.add_argument("--set", action="append", default=[], metavar="bus.KEY=VALUE",
                      help="override a key of [bus] (value parsed as TOML), e.g. "
-                          "'bus.zenoh.connect=[\"tcp/127.0.0.1:7460\"]' (repeatable)")
+                          "'bus.zenoh.connect=[\"tls/127.0.0.1:7460\"]' (repeatable)")
     bus.add_argument("--mirror", action="store_true",
                      help="zenoh: connect to the endpoints the bus file listens on (take "
                           "the plant's side of the bus, as rig plant does)")
@@ -119,7 +119,7 @@ def _to_bus(args: argparse.Namespace) -> int:
         table["channel"] = args.channel
     cfg = from_table(BusConfig, table, f"{path} [bus]")
     if args.mirror:
-        cfg = dataclasses.replace(cfg, zenoh=cfg.zenoh.mirrored())
+        cfg = dataclasses.replace(cfg, zenoh=cfg.zenoh.mirrored("gateway"))
     check_speed(args.speed)
     frames = recorded_frames(args.log, args.direction)
     stop = threading.Event()

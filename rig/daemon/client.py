@@ -6,12 +6,13 @@ rig/daemon/operator.py.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 from collections.abc import Callable, Mapping
 from typing import Any
 
-from roller_rig.drivers.zenoh_session import ZenohSessionConfig, open_session
+from roller_rig.drivers.zenoh_session import ACL_MESSAGES, Grant, open_session
 from roller_rig.rig.daemon.config import OperatorConfig
 from roller_rig.rig.daemon.operator import COMMANDS
 from roller_rig.rig.errors import OperationError
@@ -22,21 +23,22 @@ class OperatorClient:
 
     config: the daemon's ``[operator]`` table; its zenoh endpoints are mirrored (the
     client connects to what the daemon listens on) unless ``connect`` is given.
+    role: the client's identity (its certificate, docs/security.md): "operator" may
+    command, "observer" may only read. The session accepts traffic on the operator
+    keys only from a peer with the daemon's certificate.
     """
 
-    def __init__(self, config: OperatorConfig, connect: tuple[str, ...] = ()) -> None:
+    def __init__(
+        self, config: OperatorConfig, connect: tuple[str, ...] = (), role: str = "operator"
+    ) -> None:
         self.cfg = config
-        z = config.zenoh.mirrored()
+        z = config.zenoh.mirrored(role)
         if connect:
-            z = ZenohSessionConfig(
-                mode=z.mode,
-                listen=(),
-                connect=connect,
-                multicast_scouting=z.multicast_scouting,
-                gossip_scouting=z.gossip_scouting,
-            )
+            z = dataclasses.replace(z, connect=connect)
         self.zenoh = z
-        self.session: Any = open_session(z)
+        self.session: Any = open_session(
+            z, (Grant(("daemon",), ACL_MESSAGES, (config.key("**"),)),)
+        )
 
     def close(self) -> None:
         """Close the session (always, in ``finally``)."""

@@ -87,7 +87,9 @@ class OperatorConfig:
     y_ref_rate_m_s: slew-rate limit of the reference applied in the loop [m/s].
     command_timeout_s: longest wait for the loop's decision on a command [s].
     poll_interval_s: the operator thread's poll period [s].
-    zenoh: the operator interface's own zenoh session.
+    zenoh: the operator interface's own zenoh session (the daemon's side: role
+        "daemon"; TLS with mutual authentication and access control by default,
+        docs/security.md).
     """
 
     key_prefix: str = bounded(default="rig/daemon")
@@ -99,7 +101,7 @@ class OperatorConfig:
     command_timeout_s: float = bounded(gt=0.0, le=60.0, unit="s", default=0.5)
     poll_interval_s: float = bounded(gt=0.0, le=0.1, unit="s", default=0.002)
     zenoh: ZenohSessionConfig = dataclasses.field(
-        default_factory=lambda: ZenohSessionConfig(listen=("tcp/127.0.0.1:7470",))
+        default_factory=lambda: ZenohSessionConfig(listen=("tls/127.0.0.1:7470",))
     )
 
     def __post_init__(self) -> None:

@@ -38,7 +38,7 @@ from collections.abc import Mapping
 from dataclasses import asdict, dataclass
 from typing import Any
 
-from roller_rig.drivers.zenoh_session import open_session
+from roller_rig.drivers.zenoh_session import Grant, open_session
 from roller_rig.rig.daemon.config import OperatorConfig
 from roller_rig.rig.daemon.cycle import LoopCommand
 from roller_rig.rig.daemon.daemon import Daemon
@@ -57,6 +57,27 @@ LOOP_COMMANDS: Mapping[str, Request] = {
 COMMANDS = (*LOOP_COMMANDS, "ref", "record")
 """Every command word of ``P/cmd/<command>``."""
 BRIDGES = ("f", "r", "both")
+READ_KEYS = ("telemetry/**", "events/**", "heartbeat")
+"""Publishers every authenticated operator or observer may subscribe to."""
+
+
+def operator_grants(cfg: OperatorConfig) -> tuple[Grant, ...]:
+    """Access control of the daemon's operator session (docs/security.md): the
+    operator role may send commands (``P/cmd/*``); operator and observer may read the
+    status, subscribe to telemetry, events and heartbeat, and see the liveliness token.
+    Any other peer gets nothing."""
+    both = ("operator", "observer")
+    queries = ("query", "declare_queryable", "reply")
+    return (
+        Grant(("operator",), queries, (cfg.key("cmd/*"),)),
+        Grant(both, queries, (cfg.key("status"),)),
+        Grant(both, ("put", "declare_subscriber"), tuple(cfg.key(k) for k in READ_KEYS)),
+        Grant(
+            both,
+            ("liveliness_token", "declare_liveliness_subscriber", "liveliness_query"),
+            (cfg.key("alive"),),
+        ),
+    )
 
 
 @dataclass(frozen=True, slots=True)
@@ -194,7 +215,7 @@ class OperatorInterface:
         (e.g. the listen port is taken).
         """
         cfg = self.cfg
-        self.session = open_session(cfg.zenoh)
+        self.session = open_session(cfg.zenoh, operator_grants(cfg))
         try:
             s = self.session
             self._cmd_q = s.declare_queryable(cfg.key("cmd/*"))

@@ -43,6 +43,7 @@ from pathlib import Path
 from typing import Any
 
 from roller_rig.drivers.can_plant import TX_FRAMES
+from roller_rig.drivers.zenoh_session import Grant
 from roller_rig.rig.config import load_toml
 from roller_rig.rig.errors import ConfigError
 
@@ -225,6 +226,29 @@ def fault_key(channel: str) -> str:
 def status_key(channel: str) -> str:
     """The zenoh key expression of the plant's status queryable on bus ``channel``."""
     return f"rig/plant/{channel}/status"
+
+
+def command_grants(channel: str) -> tuple[Grant, ...]:
+    """Access control of the plant's command session on bus ``channel``
+    (docs/security.md): a peer of role "fault" may inject faults and read the status,
+    an "observer" may read the status; any other peer gets nothing."""
+    queries = ("query", "declare_queryable", "reply")
+    return (
+        Grant(("fault",), (*queries, "put", "declare_subscriber"), (fault_key(channel),)),
+        Grant(("fault", "observer"), queries, (status_key(channel),)),
+    )
+
+
+def commander_grants(channel: str) -> tuple[Grant, ...]:
+    """Access control of a fault-injection session: it talks to the plant ("gateway")
+    only, on the command keys of bus ``channel``."""
+    return (
+        Grant(
+            ("gateway",),
+            ("query", "declare_queryable", "reply", "put", "declare_subscriber"),
+            (fault_key(channel), status_key(channel)),
+        ),
+    )
 
 
 def send_fault(session: Any, channel: str, fault: Fault, timeout_s: float = 2.0) -> str:

@@ -86,6 +86,7 @@ from roller_rig.rig.sim.faults import (
     LASER_FRAMES,
     Fault,
     FaultKind,
+    command_grants,
     fault_from_json,
     fault_key,
     status_key,
@@ -180,14 +181,18 @@ class RollerConfig:
 class CommandConfig:
     """The zenoh session on which the plant takes fault commands and answers status.
 
-    enabled: open it. zenoh: the session (a commander connects to its listen endpoint).
-    Keys: rig/plant/<channel>/fault (put or get with a JSON fault), rig/plant/<channel>/
-    status (get: JSON status).
+    enabled: open it (off by default: it lets a peer falsify the plant's sensors).
+    zenoh: the session (a commander connects to its listen endpoint); its role is the
+    plant's, "gateway". Keys: rig/plant/<channel>/fault (put or get with a JSON fault;
+    only a peer of role "fault"), rig/plant/<channel>/status (get: JSON status; roles
+    "fault" and "observer"). Any other peer gets nothing (docs/security.md).
     """
 
-    enabled: bool = bounded(default=True)
+    enabled: bool = bounded(default=False)
     zenoh: ZenohSessionConfig = dataclasses.field(
-        default_factory=lambda: ZenohSessionConfig(listen=("tcp/127.0.0.1:7461",))
+        default_factory=lambda: ZenohSessionConfig(
+            listen=("tls/127.0.0.1:7461",), role="gateway"
+        )
     )
 
 
@@ -601,7 +606,7 @@ class PlantSimulator:
 
     def _open_commands(self) -> None:
         ch = self.setup.bus.channel
-        self._session = open_session(self.cfg.command.zenoh)
+        self._session = open_session(self.cfg.command.zenoh, command_grants(ch))
         s = self._session
         self._decls.append(s.declare_subscriber(fault_key(ch), self._on_fault_sample))
         self._decls.append(s.declare_queryable(fault_key(ch), self._on_fault_query))

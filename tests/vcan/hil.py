@@ -288,6 +288,7 @@ class HilRig:
         from roller_rig.drivers.zenoh_session import ZenohSessionConfig, open_session
         from roller_rig.rig.daemon.client import OperatorClient
         from roller_rig.rig.daemon.config import OperatorConfig
+        from roller_rig.rig.sim.faults import commander_grants
 
         self.s = settings
         scale = settings.scale
@@ -307,10 +308,11 @@ class HilRig:
         # These tests check the frame watchdogs; tests/test_safety.py checks this one.
         daemon_set = (*settings.bus, *slowed, *poll, "recorder.enabled=false",
                       "safety.overrun_limit=100000",
-                      f'operator.zenoh.listen=["tcp/127.0.0.1:{self.op_port}"]',
+                      f'operator.zenoh.listen=["tls/127.0.0.1:{self.op_port}"]',
                       *settings.extra_daemon)
         plant_set = (*settings.bus, *slowed, "recorder.enabled=false",
-                     f'plant_sim.command.zenoh.listen=["tcp/127.0.0.1:{self.cmd_port}"]',
+                     "plant_sim.command.enabled=true",
+                     f'plant_sim.command.zenoh.listen=["tls/127.0.0.1:{self.cmd_port}"]',
                      *settings.extra_plant)
         self.daemon_argv = ["run", *(f for o in daemon_set for f in ("--set", o))]
         self.plant_argv = ["plant", *(f for o in plant_set for f in ("--set", o))]
@@ -326,14 +328,15 @@ class HilRig:
             start_s = 150.0
             self.plant.wait_for("plant: ", start_s)
             self.daemon.wait_for("rig daemon running", start_s)
-            self.client = OperatorClient(OperatorConfig(), (f"tcp/127.0.0.1:{self.op_port}",))
+            self.client = OperatorClient(OperatorConfig(), (f"tls/127.0.0.1:{self.op_port}",))
             # The published telemetry (20 Hz of the daemon's clock) is cheap; a status
             # query computes loop percentiles beside the loop, so it is not polled.
             self._latest: dict[str, Any] = {}
             self._got = threading.Event()
             self._sub = self.client.subscribe("telemetry/state", self._on_telemetry)
             self._fault_session = open_session(
-                ZenohSessionConfig(connect=(f"tcp/127.0.0.1:{self.cmd_port}",))
+                ZenohSessionConfig(connect=(f"tls/127.0.0.1:{self.cmd_port}",), role="fault"),
+                commander_grants(self.channel),
             )
         except BaseException:
             self.close()

@@ -24,6 +24,7 @@ commit both files.
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import signal
 import socket
@@ -75,14 +76,19 @@ def _end(proc: subprocess.Popen[str], name: str) -> str:
 
 def record(work: Path) -> Path:
     """Run the scenario; return the recording's path (inside ``work``)."""
+    from roller_rig.drivers.zenoh_session import KEYS_ENV
     from roller_rig.rig.daemon.client import OperatorClient
     from roller_rig.rig.daemon.config import load_operator_config
+    from roller_rig.rig.tools.keys import ensure_keys
 
+    if not os.environ.get(KEYS_ENV):  # the sessions are secured: development keys
+        ensure_keys(work / "keys")
+        os.environ[KEYS_ENV] = str(work / "keys")
     bus_port, op_port, cmd_port = _free_port(), _free_port(), _free_port()
     channel = f"replay{uuid.uuid4().hex[:8]}"
     rec_dir = work / "rec"
-    listen_bus = f'["tcp/127.0.0.1:{bus_port}"]'
-    op_endpoint = f"tcp/127.0.0.1:{op_port}"
+    listen_bus = f'["tls/127.0.0.1:{bus_port}"]'
+    op_endpoint = f"tls/127.0.0.1:{op_port}"
     rig = [sys.executable, "-m", "roller_rig.rig.cli"]
     daemon = subprocess.Popen(
         [*rig, "run",
@@ -101,7 +107,7 @@ def record(work: Path) -> Path:
         [*rig, "plant", "--quiet", "--no-record",
          "--set", f'bus.channel="{channel}"',
          "--set", f"bus.zenoh.listen={listen_bus}",
-         "--set", f'plant_sim.command.zenoh.listen=["tcp/127.0.0.1:{cmd_port}"]'],
+         "--set", f'plant_sim.command.zenoh.listen=["tls/127.0.0.1:{cmd_port}"]'],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=work,
     )
     outputs = ""

@@ -261,6 +261,11 @@ class ZenohBus(can.BusABC):
             raise can.CanInitializationError(f"zenoh bus: cannot subscribe: {exc}") from exc
         super().__init__(channel=self.channel, can_filters=can_filters, **kwargs)
 
+    @property
+    def session(self) -> Any:
+        """The zenoh session the bus uses (e.g. to watch its links)."""
+        return self._session
+
     # -- receive -------------------------------------------------------------------------
 
     def _take(self, sample: Any) -> can.Message | None:

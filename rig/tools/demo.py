@@ -143,6 +143,7 @@ def run_demo(
     """Run the main job; returns what it produced. Raises RigError on failure."""
     from roller_rig.rig.daemon.client import OperatorClient
     from roller_rig.rig.daemon.config import load_rig_config
+    from roller_rig.rig.tools.keys import keys_for_run
 
     if transport == "auto":
         transport = "vcan" if vcan_available() else "zenoh"
@@ -192,6 +193,7 @@ def run_demo(
         *rt,
         *(["--set", "loop.cpu_affinity=[1]"] if two else []),
     ]
+    keys = keys_for_run(out_dir)  # the sessions are mTLS: the children read $ROLLER_RIG_KEYS
     cfg = load_rig_config(None, bus_overrides)
     progress = _Progress()
     plant_log = (out_dir / "plant.log").open("w")
@@ -199,7 +201,8 @@ def run_demo(
     say(
         f"demo: bus on {transport}"
         + (" (SocketCAN vcan0)" if transport == "vcan" else " (zenoh on loopback)")
-        + f", roller at v_R = {scenario.v_R:g} m/s; logs in {out_dir}/"
+        + f", roller at v_R = {scenario.v_R:g} m/s; logs in {out_dir}/; "
+        + f"zenoh sessions mTLS with the keys in {keys}/"
     )
     plant = _spawn(plant_cmd, plant_log)
     say(f"demo: plant simulator started (pid {plant.pid}): {' '.join(plant_cmd[2:])}")

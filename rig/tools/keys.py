@@ -30,7 +30,13 @@ from cryptography.hazmat.primitives import hashes, serialization
 from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
-from roller_rig.drivers.zenoh_session import CA_FILE, ROLES, key_files
+from roller_rig.drivers.zenoh_session import (
+    CA_FILE,
+    KEYS_ENV,
+    ROLES,
+    key_files,
+    resolve_keys_dir,
+)
 from roller_rig.rig.errors import ConfigError
 
 CA_KEY_FILE = "ca.key"
@@ -183,6 +189,20 @@ def ensure_keys(folder: str | Path) -> bool:
         return False
     init_keys(d)
     return True
+
+
+def keys_for_run(out_dir: str | Path) -> Path:
+    """The keys folder for a self-contained run (``rig demo``): the configured default
+    (:func:`resolve_keys_dir` of ""), if it holds a CA; otherwise development keys
+    created in ``<out_dir>/keys`` (kept for the next run), named by $ROLLER_RIG_KEYS for
+    this process and its children."""
+    default = resolve_keys_dir("")
+    if (default / CA_FILE).exists():
+        return default
+    folder = Path(out_dir) / "keys"
+    ensure_keys(folder)
+    os.environ[KEYS_ENV] = str(folder)
+    return folder
 
 
 def check_permissions(folder: str | Path) -> list[str]:

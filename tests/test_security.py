@@ -402,3 +402,24 @@ def test_the_zenoh_can_plugin_refuses_a_peer_without_the_peer_role(
                 gw.shutdown()
     finally:
         daemon.shutdown()
+
+
+def test_rig_ctl_as_observer_reads_the_status_and_cannot_stop_the_recording(
+    tmp_path: Path,
+) -> None:
+    from test_ctl_cli import DaemonProcess
+
+    d = DaemonProcess(tmp_path)
+    try:
+        d.wait_for("rig daemon running", 60.0)
+        r = d.ctl("--role", "observer", "--wait", "5", "status")
+        assert r.returncode == 0 and "recorder:   recording" in r.stdout, r.stderr
+        r = d.ctl("--role", "observer", "--wait", "5", "record", "stop")
+        assert r.returncode == 2 and "no rig daemon answering" in r.stderr, (r.stdout, r.stderr)
+        r = d.ctl("--wait", "5", "status")
+        assert r.returncode == 0 and "recorder:   recording" in r.stdout, r.stderr
+        r = d.ctl("--wait", "5", "record", "stop")
+        assert r.returncode == 0 and "accepted: recording stopped" in r.stdout, r.stdout
+    finally:
+        d.proc.terminate()
+        d.proc.wait(30)

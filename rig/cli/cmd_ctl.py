@@ -26,6 +26,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
                         help="zenoh endpoint of the daemon, e.g. tls/127.0.0.1:7470 "
                              "(default: the daemon's listen endpoints from the config)")
+    parser.add_argument("--role", choices=("operator", "observer"), default="operator",
+                        help="the identity (certificate) to connect with: an observer may "
+                             "only read (docs/security.md; default operator)")
     parser.add_argument("--wait", type=float, default=2.0, metavar="S",
                         help="how long to wait for a daemon to answer [s] (default 2)")
     parser.add_argument("--json", action="store_true", help="print the answer as JSON")
@@ -89,7 +92,7 @@ def run(args: argparse.Namespace) -> int:
     if not args.wait > 0:
         raise ConfigError(f"--wait must be > 0 s, got {args.wait}")
     cfg = load_operator_config(args.config, args.set)
-    with OperatorClient(cfg, tuple(args.connect)) as client:
+    with OperatorClient(cfg, tuple(args.connect), role=args.role) as client:
         if args.action == "status":
             doc = client.status(args.wait)
             if args.json:

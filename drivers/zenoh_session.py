@@ -227,10 +227,6 @@ class ZenohSessionConfig:
             role=role,
         )
 
-    def with_role(self, role: str) -> ZenohSessionConfig:
-        """The same session configuration with identity ``role``."""
-        return dataclasses.replace(self, role=role)
-
 
 def _tls_files(cfg: ZenohSessionConfig) -> tuple[Path, Path, Path]:
     d = cfg.keys_dir

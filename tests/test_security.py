@@ -40,11 +40,12 @@ from roller_rig.drivers.zenoh_session import (
     key_files,
     open_session,
 )
-from roller_rig.rig.config import from_table
+from roller_rig.rig.config import from_table, load_toml
 from roller_rig.rig.daemon.client import OperatorClient
 from roller_rig.rig.daemon.config import load_operator_config
 from roller_rig.rig.errors import ConfigError, InitializationError
 from roller_rig.rig.sim.faults import commander_grants, status_key
+from roller_rig.rig.sim.simulator import DEFAULT_PLANT_SIM_TOML, CommandConfig
 
 RIG = [sys.executable, "-m", "roller_rig.rig.cli"]
 PROBE = Path(__file__).with_name("zenoh_probe.py")
@@ -402,6 +403,37 @@ def test_the_zenoh_can_plugin_refuses_a_peer_without_the_peer_role(
                 gw.shutdown()
     finally:
         daemon.shutdown()
+
+
+def test_the_plant_fault_port_is_off_by_default_and_only_for_the_fault_role(
+    rig: Rig, rig_keys: Path, foreign_keys: Path
+) -> None:
+    assert not CommandConfig().enabled
+    assert load_toml(DEFAULT_PLANT_SIM_TOML)["plant_sim"]["command"]["enabled"] is False
+    assert wait_for(lambda: rig.plant_status() is not None, 60.0), "the plant does not answer"
+    drop = json.dumps({"fault": "drop", "frame": "LASER_F", "duration": 5.0})
+    fault_key = f"rig/plant/{rig.channel}/fault"
+    attacks = [{"op": "get", "key": fault_key, "payload": drop},
+               {"op": "put", "key": fault_key, "hex": drop.encode().hex()},
+               {"op": "get", "key": status_key(rig.channel)}]
+    endpoint = f"tls/127.0.0.1:{rig.cmd_port}"
+    for name, ep, tls in (
+        ("plain tcp", f"tcp/127.0.0.1:{rig.cmd_port}", None),
+        ("fault certificate of another CA", endpoint, tls_of(foreign_keys, "fault")),
+        ("operator", endpoint, tls_of(rig_keys, "operator")),
+        ("observer", endpoint, tls_of(rig_keys, "observer")),
+    ):
+        out = probe(ep, tls, attacks)
+        assert out["results"][0] == [], (name, out)
+        status = out["results"][2]
+        if name == "observer":  # linked, and may read the status
+            assert out["linked"] and json.loads(status[0])["faults_applied"] == 0
+        else:
+            assert status == [], (name, out)
+        st = rig.plant_status()
+        assert st is not None and st["faults_applied"] == 0 and st["command_errors"] == 0, name
+    out = probe(endpoint, tls_of(rig_keys, "fault"), attacks[:1])
+    assert json.loads(out["results"][0][0]) == {"ok": "drop LASER_F for 5 s now"}
 
 
 def test_rig_ctl_as_observer_reads_the_status_and_cannot_stop_the_recording(

@@ -353,6 +353,9 @@ def main(argv: list[str] | None = None) -> int:
                          "recorder.writer='\"thread\"'")
     ap.add_argument("--json", type=Path, help="also write the figures as JSON")
     args = ap.parse_args(argv)
+    from roller_rig.rig.tools.keys import keys_for_run
+
+    keys_for_run(tempfile.mkdtemp(prefix="rig-bench-"))  # the zenoh sessions are mTLS
     results: dict[str, Any] = {}
     results["control_step"] = s = bench_control_step(args.steps)
     print(f"control step (2 x laser E2E check + decode, cascade, torque E2E + encode): "

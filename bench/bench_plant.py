@@ -159,6 +159,11 @@ def main(argv: list[str] | None = None) -> int:
         help="record as `rig plant` does, into DIR (default: recording off)",
     )
     args = ap.parse_args(argv)
+    import tempfile
+
+    from roller_rig.rig.tools.keys import keys_for_run
+
+    keys_for_run(tempfile.mkdtemp(prefix="rig-bench-"))  # the zenoh sessions are mTLS
 
     channel = f"bench{uuid.uuid4().hex[:8]}"
     if args.bus == "virtual":

@@ -182,10 +182,11 @@ class CommandConfig:
     """The zenoh session on which the plant takes fault commands and answers status.
 
     enabled: open it (off by default: it lets a peer falsify the plant's sensors).
-    zenoh: the session (a commander connects to its listen endpoint); its role is the
-    plant's, "gateway". Keys: rig/plant/<channel>/fault (put or get with a JSON fault;
-    only a peer of role "fault"), rig/plant/<channel>/status (get: JSON status; roles
-    "fault" and "observer"). Any other peer gets nothing (docs/security.md).
+    zenoh: the session (a commander connects to its listen endpoint); it always runs
+    with the plant's role, "gateway" (its ``role`` key is ignored). Keys:
+    rig/plant/<channel>/fault (put or get with a JSON fault; only a peer of role
+    "fault"), rig/plant/<channel>/status (get: JSON status; roles "fault" and
+    "observer"). Any other peer gets nothing (docs/security.md).
     """
 
     enabled: bool = bounded(default=False)
@@ -606,7 +607,9 @@ class PlantSimulator:
 
     def _open_commands(self) -> None:
         ch = self.setup.bus.channel
-        self._session = open_session(self.cfg.command.zenoh, command_grants(ch))
+        # the plant's identity is the gateway role whatever the table says
+        zcfg = dataclasses.replace(self.cfg.command.zenoh, role="gateway")
+        self._session = open_session(zcfg, command_grants(ch))
         s = self._session
         self._decls.append(s.declare_subscriber(fault_key(ch), self._on_fault_sample))
         self._decls.append(s.declare_queryable(fault_key(ch), self._on_fault_query))

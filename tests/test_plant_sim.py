@@ -879,7 +879,8 @@ def test_fault_commands_and_status_over_zenoh() -> None:
     try:
         client = ZenohSessionConfig(connect=(f"tls/127.0.0.1:{port}",), role="fault")
         with closing_session(client, commander_grants(ch)) as session:
-            deadline = time.monotonic() + 30.0  # the TLS link and the plant start-up on a loaded machine
+            # the TLS link and the plant start-up on a loaded machine
+            deadline = time.monotonic() + 30.0
             answer = None
             while answer is None and time.monotonic() < deadline:
                 try:

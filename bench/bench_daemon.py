@@ -232,10 +232,10 @@ def bench_latency(duration: float, rate: float, rec_dir: Path, transport: str,
     channel = f"bench{uuid.uuid4().hex[:8]}"
     over = [f"bus.interface=\"{transport}\"", f"bus.channel=\"{channel}\"",
             f"recorder.directory=\"{rec_dir}\"", f"loop.rate_hz={rate}",
-            f"controller.f_s={rate}", f"operator.zenoh.listen=[\"tcp/127.0.0.1:{_free_port()}\"]",
+            f"controller.f_s={rate}", f"operator.zenoh.listen=[\"tls/127.0.0.1:{_free_port()}\"]",
             *rt]
     if transport == "zenoh":
-        over.append(f"bus.zenoh.listen=[\"tcp/127.0.0.1:{_free_port()}\"]")
+        over.append(f"bus.zenoh.listen=[\"tls/127.0.0.1:{_free_port()}\"]")
     cfg = load_rig_config(overrides=over)
     plant_if: PlantCanInterface | None = None
     proc: Any = None
@@ -353,6 +353,9 @@ def main(argv: list[str] | None = None) -> int:
                          "recorder.writer='\"thread\"'")
     ap.add_argument("--json", type=Path, help="also write the figures as JSON")
     args = ap.parse_args(argv)
+    from roller_rig.rig.tools.keys import keys_for_run
+
+    keys_for_run(tempfile.mkdtemp(prefix="rig-bench-"))  # the zenoh sessions are mTLS
     results: dict[str, Any] = {}
     results["control_step"] = s = bench_control_step(args.steps)
     print(f"control step (2 x laser E2E check + decode, cascade, torque E2E + encode): "

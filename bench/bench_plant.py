@@ -159,6 +159,11 @@ def main(argv: list[str] | None = None) -> int:
         help="record as `rig plant` does, into DIR (default: recording off)",
     )
     args = ap.parse_args(argv)
+    import tempfile
+
+    from roller_rig.rig.tools.keys import keys_for_run
+
+    keys_for_run(tempfile.mkdtemp(prefix="rig-bench-"))  # the zenoh sessions are mTLS
 
     channel = f"bench{uuid.uuid4().hex[:8]}"
     if args.bus == "virtual":
@@ -169,7 +174,7 @@ def main(argv: list[str] | None = None) -> int:
             {
                 "interface": "zenoh",
                 "channel": channel,
-                "zenoh": {"listen": [f"tcp/127.0.0.1:{_free_port()}"]},
+                "zenoh": {"listen": [f"tls/127.0.0.1:{_free_port()}"]},
             },
             "bench [bus]",
         )

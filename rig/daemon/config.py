@@ -103,7 +103,9 @@ class OperatorConfig:
     estop_reset_hold_s: a reset sent this soon after an estop request is refused, so a
         reset (or a script's reset-enable) in flight when the estop was pressed cannot
         undo it [s].
-    zenoh: the operator interface's own zenoh session.
+    zenoh: the operator interface's own zenoh session (the daemon's side: role
+        "daemon"; TLS with mutual authentication and access control by default,
+        docs/security.md).
     """
 
     key_prefix: str = bounded(default="rig/daemon")
@@ -125,7 +127,7 @@ class OperatorConfig:
     max_waiting: int = bounded(ge=1, le=100_000, default=64)
     estop_reset_hold_s: float = bounded(ge=0.0, le=60.0, unit="s", default=1.0)
     zenoh: ZenohSessionConfig = dataclasses.field(
-        default_factory=lambda: ZenohSessionConfig(listen=("tcp/127.0.0.1:7470",))
+        default_factory=lambda: ZenohSessionConfig(listen=("tls/127.0.0.1:7470",))
     )
 
     def __post_init__(self) -> None:

@@ -67,7 +67,7 @@ from typing import Any
 
 from zenoh.handlers import Callback
 
-from roller_rig.drivers.zenoh_session import open_session
+from roller_rig.drivers.zenoh_session import Grant, open_session
 from roller_rig.rig.daemon.commands import (
     BRIDGES,
     COMMANDS,
@@ -100,6 +100,27 @@ COMMAND_BACKLOG = 16384
 once (on zenoh's network thread)."""
 ANONYMOUS = "anonymous"
 """The sender of a query that carries no source info."""
+READ_KEYS = ("telemetry/**", "events/**", "heartbeat")
+"""Publishers every authenticated operator or observer may subscribe to."""
+
+
+def operator_grants(cfg: OperatorConfig) -> tuple[Grant, ...]:
+    """Access control of the daemon's operator session (docs/security.md): the
+    operator role may send commands (``P/cmd/**``); operator and observer may read the
+    status, subscribe to telemetry, events and heartbeat, and see the liveliness token.
+    Any other peer gets nothing."""
+    both = ("operator", "observer")
+    queries = ("query", "declare_queryable", "reply")
+    return (
+        Grant(("operator",), queries, (cfg.key("cmd/**"),)),
+        Grant(both, queries, (cfg.key("status"),)),
+        Grant(both, ("put", "declare_subscriber"), tuple(cfg.key(k) for k in READ_KEYS)),
+        Grant(
+            both,
+            ("liveliness_token", "declare_liveliness_subscriber", "liveliness_query"),
+            (cfg.key("alive"),),
+        ),
+    )
 
 
 @dataclass(frozen=True, slots=True)
@@ -387,7 +408,7 @@ class OperatorInterface:
         cfg = self.cfg
         self._stop.clear()
         self._record = _RecordWorker(self.daemon)
-        self.session = open_session(cfg.zenoh)
+        self.session = open_session(cfg.zenoh, operator_grants(cfg))
         try:
             s = self.session
             for key, name in self._stop_keys.items():

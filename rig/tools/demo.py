@@ -103,7 +103,7 @@ class DemoInstance:
 
     @staticmethod
     def endpoint(port: int) -> str:
-        return f"tcp/{HOST}:{port}"
+        return f"tls/{HOST}:{port}"
 
 
 @dataclass(frozen=True)
@@ -493,6 +493,7 @@ def run_demo(
     it was given is taken."""
     from roller_rig.rig.daemon.client import OperatorClient
     from roller_rig.rig.daemon.config import load_rig_config
+    from roller_rig.rig.tools.keys import keys_for_run
 
     if transport == "auto":
         transport = "vcan" if vcan_available() else "zenoh"
@@ -503,6 +504,7 @@ def run_demo(
     inst = claim_instance(ports, transport)
     out_dir.mkdir(parents=True, exist_ok=True)
     rec_dir = out_dir / "recordings"
+    keys = keys_for_run(out_dir)  # the sessions are mTLS: the children read $ROLLER_RIG_KEYS
     cmds = child_commands(inst, scenario, transport, rec_dir)
     cfg = load_rig_config(None, cmds.daemon_overrides)
     where = f"{inst.endpoint(inst.operator_port)} (keys {inst.key_prefix}/...)"
@@ -518,7 +520,8 @@ def run_demo(
             else f" (zenoh on {inst.endpoint(inst.bus_port)}, channel {inst.bus_channel})"
         )
         + f", roller at v_R = {scenario.v_R:g} m/s; instance {inst.instance}: operator on "
-        f"{where}, plant commands on {inst.endpoint(inst.plant_port)}; logs in {out_dir}/"
+        f"{where}, plant commands on {inst.endpoint(inst.plant_port)}; logs in {out_dir}/; "
+        f"zenoh sessions mTLS with the keys in {keys}/"
     )
     children = Children(out_dir)
     plant = _spawn(cmds.plant, plant_log)

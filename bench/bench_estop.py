@@ -53,9 +53,18 @@ FLOOD_MIX: tuple[tuple[str, str], ...] = (
 
 
 def _session(endpoint: str) -> Any:
-    from roller_rig.drivers.zenoh_session import ZenohSessionConfig, open_session
+    """A session with the operator's certificate that accepts the daemon's answers."""
+    from roller_rig.drivers.zenoh_session import (
+        ACL_MESSAGES,
+        Grant,
+        ZenohSessionConfig,
+        open_session,
+    )
 
-    return open_session(ZenohSessionConfig(connect=(endpoint,)))
+    return open_session(
+        ZenohSessionConfig(connect=(endpoint,), role="operator"),
+        (Grant(("daemon",), ACL_MESSAGES, ("rig/**",)),),
+    )
 
 
 def flood(endpoint: str, n: int, prefix: str = PREFIX, repeat: int = 1) -> dict[str, Any]:
@@ -185,7 +194,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
 
     tmp = Path(tempfile.mkdtemp(prefix="bench-estop-"))
     port = _free_port()
-    endpoint = f"tcp/127.0.0.1:{port}"
+    endpoint = f"tls/127.0.0.1:{port}"
     cfg = load_rig_config(
         overrides=(
             'bus.interface="virtual"',

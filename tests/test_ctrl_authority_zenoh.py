@@ -79,7 +79,7 @@ def _plant(
 ) -> tuple[subprocess.Popen[str], Callable[[], tuple[str, str]]]:
     """``rig plant`` connecting to ``connect`` (the first given as the bus's listen
     endpoint, the others as its connect endpoints: mirrored, the plant connects to all)."""
-    eps = [f'"tcp/127.0.0.1:{p}"' for p in connect]
+    eps = [f'"tls/127.0.0.1:{p}"' for p in connect]
     proc = subprocess.Popen(
         [
             sys.executable,
@@ -159,8 +159,8 @@ def _bus(channel: str, listen: list[int], connect: list[int]) -> BusConfig:
             "interface": "zenoh",
             "channel": channel,
             "zenoh": {
-                "listen": [f"tcp/127.0.0.1:{p}" for p in listen],
-                "connect": [f"tcp/127.0.0.1:{p}" for p in connect],
+                "listen": [f"tls/127.0.0.1:{p}" for p in listen],
+                "connect": [f"tls/127.0.0.1:{p}" for p in connect],
             },
         },
         "test [bus]",
@@ -177,7 +177,7 @@ def test_two_controllers_one_plant(tmp_path: Path, channel: str) -> None:
     cfg = load_rig_config(
         overrides=(
             f'bus.channel="{channel}"',
-            f'bus.zenoh.listen=["tcp/127.0.0.1:{port_a}"]',
+            f'bus.zenoh.listen=["tls/127.0.0.1:{port_a}"]',
             "recorder.enabled=false",
             *TOLERANT,
         )
@@ -206,7 +206,11 @@ def test_two_controllers_one_plant(tmp_path: Path, channel: str) -> None:
         second.sending = True
         fault = f"second controller on the bus: instance 0x{OTHER:08X} beside 0x{own:08X}"
         assert _wait(lambda: daemon.state() is State.FAULT, 20.0), daemon.status()
-        assert str(daemon.status()["telemetry"]["fault"]).startswith(fault)
+        # Over zenoh the access control lets a daemon exchange frames with the gateway
+        # only, so the first daemon never hears the second (docs/security.md): it faults
+        # on the converters' FAULT, and the plant names the second controller (below).
+        # On a CAN bus the daemon names it itself (tests/test_ctrl_authority.py).
+        assert str(daemon.status()["telemetry"]["fault"]) in (fault, "converter fault")
         # the plant: converters FAULT, torque zero, PLANT_STATUS FAULT, while the second
         # still sends 5 N m
         faulted = int(ConverterState.FAULT)
@@ -215,7 +219,7 @@ def test_two_controllers_one_plant(tmp_path: Path, channel: str) -> None:
             20.0,
         ), (iface.conv_state, iface.plant_state)
         assert _wait(lambda: iface.tau_act == [0.0] * 4, 5.0), iface.tau_act
-        assert second.iface.foreign_instance == own  # the second saw the daemon too
+        # (over zenoh neither daemon hears the other: the access control, above)
         assert proc.poll() is None, "rig plant exited"
     finally:
         if second is not None:
@@ -295,7 +299,7 @@ def test_a_forged_torque_stream_after_the_daemon_is_gone_is_not_applied(
     cfg = load_rig_config(
         overrides=(
             f'bus.channel="{channel}"',
-            f'bus.zenoh.listen=["tcp/127.0.0.1:{port_a}"]',
+            f'bus.zenoh.listen=["tls/127.0.0.1:{port_a}"]',
             "recorder.enabled=false",
             *TOLERANT,
         )

@@ -99,7 +99,7 @@ class OtherDaemon(Process):
     """A daemon the demo must not touch: python-can's virtual bus, 100 Hz, recording."""
 
     def __init__(self, tmp_path: Path, port: int) -> None:
-        self.endpoint = f"tcp/127.0.0.1:{port}"
+        self.endpoint = f"tls/127.0.0.1:{port}"
         self.rec_dir = tmp_path / "other-rec"
         super().__init__(
             [RIG, "run", "--instance", "other",

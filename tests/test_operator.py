@@ -21,7 +21,12 @@ from typing import Any
 import pytest
 from test_daemon import FakePlant, make_config
 
-from roller_rig.drivers.zenoh_session import ZenohSessionConfig, closing_session
+from roller_rig.drivers.zenoh_session import (
+    ACL_MESSAGES,
+    Grant,
+    ZenohSessionConfig,
+    closing_session,
+)
 from roller_rig.rig.daemon.channels import LoopSummary, Operator
 from roller_rig.rig.daemon.client import OperatorClient
 from roller_rig.rig.daemon.config import OperatorConfig
@@ -295,9 +300,11 @@ def raw_get(session: Any, key: str, payload: bytes | str = b"") -> list[dict[str
 
 
 def test_every_malformed_input_gets_a_refusal_naming_the_problem(live: Live) -> None:
-    # a plain zenoh session, knowing only the key expressions: no source info, no client
+    # a zenoh session with the operator's certificate, knowing only the key expressions:
+    # no source info, no client
     live.wait_state("READY")
-    with closing_session(ZenohSessionConfig(connect=(f"tcp/127.0.0.1:{live.port}",))) as s:
+    operator = ZenohSessionConfig(connect=(f"tls/127.0.0.1:{live.port}",), role="operator")
+    with closing_session(operator, (Grant(("daemon",), ACL_MESSAGES, ("rig/**",)),)) as s:
         time.sleep(0.3)
         p = "rig/daemon/cmd/"
         cases = [
@@ -352,7 +359,7 @@ def test_estop_during_a_flood_of_10000_commands(tmp_path: Path) -> None:
         lv.wait_state("RUNNING")
         moves: list[dict[str, Any]] = []
         sub = lv.client.subscribe("events/transition", moves.append)
-        flood = start_flood(f"tcp/127.0.0.1:{lv.port}", 10_000)
+        flood = start_flood(f"tls/127.0.0.1:{lv.port}", 10_000)
         # the flood has reached the daemon (its refusals are being logged)
         assert wait_for(lambda: any("refused" in e for e in lv.daemon.events), 30.0)
         t0 = time.monotonic()

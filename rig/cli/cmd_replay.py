@@ -65,7 +65,8 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _controller(args: argparse.Namespace) -> int:
-    from roller_rig.rig.tools.replay import load_params_file, load_replay_log, plot_torques, replay
+    from roller_rig.control.cascade import load_controller_params
+    from roller_rig.rig.tools.replay import load_replay_log, plot_torques, replay
 
     log = load_replay_log(args.log)
     own = replay(log)
@@ -75,7 +76,7 @@ def _controller(args: argparse.Namespace) -> int:
     results = [("replay, log config", own)]
     other = None
     if args.config is not None:
-        other = replay(log, load_params_file(args.config))
+        other = replay(log, load_controller_params(args.config))
         print(f"{args.config}: {other.summary()}")
         results.append((f"replay, {args.config.name}", other))
     if args.json is not None:

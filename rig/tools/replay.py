@@ -52,7 +52,7 @@ import dataclasses
 import json
 import math
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -74,72 +74,47 @@ from roller_rig.rig.recording import reader as logread
 from roller_rig.rig.recording.catalogue import RecordChannel
 from roller_rig.rig.recording.recorder import Field
 
-_NEEDED: tuple[tuple[type[RecordChannel], tuple[Field, ...]], ...] = (
-    (Laser, (Laser.y_f, Laser.psi_f, Laser.y_r, Laser.psi_r)),
-    (Reference, (Reference.y_ref_f, Reference.y_ref_r)),
-    (Safety, (Safety.controller_active,)),
-    (Torque, (Torque.tau_f, Torque.tau_r, Torque.torque_limit)),
-    (
-        Cascade,
-        (
-            Cascade.integrator_f,
-            Cascade.derivative_f,
-            Cascade.valid_f,
-            Cascade.integrator_r,
-            Cascade.derivative_r,
-            Cascade.valid_r,
-        ),
-    ),
-)
-"""The daemon's channels replay reads, and their fields it needs."""
-
-REQUIRED: dict[str, tuple[str, ...]] = {
-    ch.topic: tuple(f.name for f in fields) for ch, fields in _NEEDED
+_SOURCES: dict[str, tuple[type[RecordChannel], Field, Field]] = {
+    "y_f": (Laser, Laser.y_f, Cycle.y_f),
+    "psi_f": (Laser, Laser.psi_f, Cycle.psi_f),
+    "y_r": (Laser, Laser.y_r, Cycle.y_r),
+    "psi_r": (Laser, Laser.psi_r, Cycle.psi_r),
+    "y_ref_f": (Reference, Reference.y_ref_f, Cycle.y_ref_f),
+    "y_ref_r": (Reference, Reference.y_ref_r, Cycle.y_ref_r),
+    "enabled": (Safety, Safety.controller_active, Cycle.controller_active),
+    "tau_f": (Torque, Torque.tau_f, Cycle.tau_f),
+    "tau_r": (Torque, Torque.tau_r, Cycle.tau_r),
+    "torque_limit": (Torque, Torque.torque_limit, Cycle.torque_limit),
+    "integrator_f": (Cascade, Cascade.integrator_f, Cycle.integrator_f),
+    "derivative_f": (Cascade, Cascade.derivative_f, Cycle.derivative_f),
+    "valid_f": (Cascade, Cascade.valid_f, Cycle.valid_f),
+    "integrator_r": (Cascade, Cascade.integrator_r, Cycle.integrator_r),
+    "derivative_r": (Cascade, Cascade.derivative_r, Cycle.derivative_r),
+    "valid_r": (Cascade, Cascade.valid_r, Cycle.valid_r),
 }
-"""Topic -> the fields replay needs."""
+"""The per-cycle arrays of :class:`ReplayLog`: the daemon's channel and field each is
+read from in a recording without :class:`Cycle`, and the field of :class:`Cycle` that
+carries the same value."""
+
+
+def _kind(f: Field) -> str:
+    return "bool" if f.type == "boolean" else "float"
+
 
 COLUMNS: dict[str, dict[str, str]] = {
-    ch.topic: {f.name: "bool" if f.type == "boolean" else "float" for f in fields}
-    for ch, fields in _NEEDED
+    ch.topic: {f.name: _kind(f) for c, f, _ in _SOURCES.values() if c is ch}
+    for ch, _, _ in _SOURCES.values()
 }
 """What :func:`load_replay_log` asks rig.logread.scan_log for in a recording without
 :class:`Cycle`: flags as bool, the rest as float64 (JSON null: NaN)."""
 
-_CYCLE_FIELDS: tuple[Field, ...] = (
-    Cycle.y_f,
-    Cycle.psi_f,
-    Cycle.y_r,
-    Cycle.psi_r,
-    Cycle.y_ref_f,
-    Cycle.y_ref_r,
-    Cycle.controller_active,
-    Cycle.tau_f,
-    Cycle.tau_r,
-    Cycle.torque_limit,
-    Cycle.integrator_f,
-    Cycle.derivative_f,
-    Cycle.valid_f,
-    Cycle.integrator_r,
-    Cycle.derivative_r,
-    Cycle.valid_r,
-)
-"""The fields of :class:`Cycle` that carry the fields of :data:`_NEEDED`, in its order."""
+REQUIRED: dict[str, tuple[str, ...]] = {t: tuple(f) for t, f in COLUMNS.items()}
+"""Topic -> the fields replay needs."""
 
 CYCLE_COLUMNS: dict[str, dict[str, str]] = {
-    Cycle.topic: {f.name: "bool" if f.type == "boolean" else "float" for f in _CYCLE_FIELDS}
+    Cycle.topic: {c.name: _kind(c) for _, _, c in _SOURCES.values()}
 }
 """The same values from the fixed-layout channel :class:`Cycle`."""
-
-
-def _as_channels(got: logread.TopicColumns) -> dict[str, logread.TopicColumns]:
-    """The columns of :class:`Cycle` as those of the channels of :data:`_NEEDED`."""
-    needed = [(ch, f) for ch, fields in _NEEDED for f in fields]
-    assert len(needed) == len(_CYCLE_FIELDS)
-    out: dict[str, logread.TopicColumns] = {}
-    for (ch, f), c in zip(needed, _CYCLE_FIELDS, strict=True):
-        cols = out.setdefault(ch.topic, logread.TopicColumns(got.t_ns, {}))
-        cols.values[f.name] = got.values[c.name]
-    return out
 
 
 Array = npt.NDArray[np.float64]
@@ -219,47 +194,55 @@ def load_replay_log(path: str | Path) -> ReplayLog:
     p = Path(path)
     # the fixed-layout channel (a complete file: through its indexes, that topic only)
     scan = logread.scan_log(p, columns=CYCLE_COLUMNS)
-    topics = {c.topic: c for c in scan.info.channels}
-    cycle = topics.get(Cycle.topic)
-    if cycle is not None:
-        absent = [f for f in CYCLE_COLUMNS[Cycle.topic] if f not in cycle.fields]
-        if absent:
-            raise LogFormatError(f"{p}: channel {Cycle.topic} has no field(s) {', '.join(absent)}")
-        if cycle.count == 0:
-            raise LogFormatError(f"{p}: channel {Cycle.topic} holds no message")
-        log = _join(
-            p,
-            _as_channels(scan.columns[Cycle.topic]),
-            _log_params(p, scan),
-            _log_config(p, scan),
-            scan.info.drops,
-        )
+    if any(c.topic == Cycle.topic for c in scan.info.channels):
+        _check_channels(p, scan.info, CYCLE_COLUMNS)
+        cycle = scan.columns[Cycle.topic]
+        t_ns = _increasing(p, Cycle.topic, cycle.t_ns)
         # a dropped message is a whole missing cycle: a step of more than 1.5 periods
-        dt = np.diff(log.t_ns)
+        dt = np.diff(t_ns)
+        gap = np.zeros(t_ns.size, dtype=bool)
         if dt.size:
-            gap = log.gap_before.copy()
-            gap[1:] |= dt > 1.5 * float(np.median(dt))
-            log = dataclasses.replace(log, gap_before=gap)
-        return log
-    # an older recording: one channel per kind, every cycle at the same log time
-    scan = logread.scan_log(p, columns=COLUMNS)
-    info = scan.info
+            gap[1:] = dt > 1.5 * float(np.median(dt))
+        rows = {name: cycle.values[c.name] for name, (_, _, c) in _SOURCES.items()}
+    else:
+        # an older recording: one channel per kind, every cycle at the same log time
+        scan = logread.scan_log(p, columns=COLUMNS)
+        _check_channels(p, scan.info, REQUIRED)
+        t_ns, gap, picked = _join(p, scan.columns)
+        rows = {
+            name: scan.columns[ch.topic].values[f.name][picked[ch.topic]]
+            for name, (ch, f, _) in _SOURCES.items()
+        }
+    config = _log_config(p, scan)
+    return ReplayLog(
+        path=str(p),
+        t_ns=t_ns,
+        gap_before=gap,
+        params=params_from_log_config(config, str(p)),
+        config=config,
+        dropped=scan.info.drops,
+        **rows,
+    )
+
+
+def _check_channels(p: Path, info: logread.LogInfo, required: Mapping[str, Any]) -> None:
+    """Every topic of ``required`` is in the recording, has the fields ``required``
+    names and holds a message."""
     topics = {c.topic: c for c in info.channels}
-    missing = [t for t in REQUIRED if t not in topics]
+    missing = [t for t in required if t not in topics]
     if missing:
         raise LogFormatError(
             f"{p}: cannot replay the controller: missing channel(s) {', '.join(missing)} "
             f"(the daemon records them every cycle; this log has "
             f"{', '.join(sorted(topics)) or 'no channels'})"
         )
-    for topic, names in REQUIRED.items():
+    for topic, names in required.items():
         absent = [f for f in names if f not in topics[topic].fields]
         if absent:
             raise LogFormatError(f"{p}: channel {topic} has no field(s) {', '.join(absent)}")
-    empty = [t for t in REQUIRED if topics[t].count == 0]
+    empty = [t for t in required if topics[t].count == 0]
     if empty:
         raise LogFormatError(f"{p}: channel(s) {', '.join(empty)} hold no message")
-    return _join(p, scan.columns, _log_params(p, scan), _log_config(p, scan), info.drops)
 
 
 def _log_config(p: Path, scan: logread.LogScan) -> dict[str, Any]:
@@ -279,26 +262,22 @@ def _log_config(p: Path, scan: logread.LogScan) -> dict[str, Any]:
     return config
 
 
-def _log_params(p: Path, scan: logread.LogScan) -> ControllerParams:
-    """The controller parameters of the recording's stored configuration."""
-    return params_from_log_config(_log_config(p, scan), str(p))
+def _increasing(path: Path, topic: str, t_ns: npt.NDArray[np.int64]) -> npt.NDArray[np.int64]:
+    """``t_ns``, checked to hold one message per cycle in order."""
+    if t_ns.size > 1 and np.any(np.diff(t_ns) <= 0):
+        raise LogFormatError(
+            f"{path}: channel {topic} has more than one message per cycle or is out of "
+            "order; replay needs one message per cycle"
+        )
+    return t_ns
 
 
 def _join(
-    path: Path,
-    columns: dict[str, logread.TopicColumns],
-    params: ControllerParams,
-    config: dict[str, Any],
-    dropped: int | None,
-) -> ReplayLog:
-    """One row per log time present in every channel; mark gaps."""
-    times = {t: columns[t].t_ns for t in REQUIRED}
-    for topic, tt in times.items():
-        if tt.size > 1 and np.any(np.diff(tt) <= 0):
-            raise LogFormatError(
-                f"{path}: channel {topic} has more than one message per cycle or is out of "
-                "order; replay needs one message per cycle"
-            )
+    path: Path, columns: dict[str, logread.TopicColumns]
+) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.bool_], dict[str, npt.NDArray[np.intp]]]:
+    """The log times present in every channel of :data:`REQUIRED`, whether a cycle is
+    missing before each, and per channel the index of each of those times."""
+    times = {t: _increasing(path, t, columns[t].t_ns) for t in REQUIRED}
     union = np.unique(np.concatenate(list(times.values())))
     common = union
     for tt in times.values():
@@ -309,37 +288,7 @@ def _join(
     pos = np.searchsorted(union, common)
     gap = np.zeros(common.size, dtype=bool)
     gap[1:] = np.diff(pos) > 1
-    picked: dict[str, npt.NDArray[np.intp]] = {
-        t: np.searchsorted(tt, common) for t, tt in times.items()
-    }
-
-    def col(channel: type[RecordChannel], field: Field) -> npt.NDArray[Any]:
-        return columns[channel.topic].values[field.name][picked[channel.topic]]
-
-    return ReplayLog(
-        path=str(path),
-        t_ns=common,
-        y_f=col(Laser, Laser.y_f),
-        psi_f=col(Laser, Laser.psi_f),
-        y_r=col(Laser, Laser.y_r),
-        psi_r=col(Laser, Laser.psi_r),
-        y_ref_f=col(Reference, Reference.y_ref_f),
-        y_ref_r=col(Reference, Reference.y_ref_r),
-        torque_limit=col(Torque, Torque.torque_limit),
-        enabled=col(Safety, Safety.controller_active),
-        tau_f=col(Torque, Torque.tau_f),
-        tau_r=col(Torque, Torque.tau_r),
-        integrator_f=col(Cascade, Cascade.integrator_f),
-        derivative_f=col(Cascade, Cascade.derivative_f),
-        valid_f=col(Cascade, Cascade.valid_f),
-        integrator_r=col(Cascade, Cascade.integrator_r),
-        derivative_r=col(Cascade, Cascade.derivative_r),
-        valid_r=col(Cascade, Cascade.valid_r),
-        gap_before=gap,
-        params=params,
-        config=config,
-        dropped=dropped,
-    )
+    return common, gap, {t: np.searchsorted(tt, common) for t, tt in times.items()}
 
 
 # ---------------------------------------------------------------------------- replay
@@ -422,9 +371,6 @@ class ReplayResult:
     def as_dict(self) -> dict[str, Any]:
         """A JSON-able report (no per-cycle arrays)."""
 
-        def bridge(b: BridgeDiff) -> dict[str, Any]:
-            return dataclasses.asdict(b)
-
         return {
             "log": self.log.path,
             "cycles": self.log.cycles,
@@ -438,8 +384,8 @@ class ReplayResult:
             "first_diverging_t_s": (
                 None if self.first_diverging is None else self.time_s(self.first_diverging)
             ),
-            "tau_f": bridge(self.front),
-            "tau_r": bridge(self.rear),
+            "tau_f": dataclasses.asdict(self.front),
+            "tau_r": dataclasses.asdict(self.rear),
             "params": {
                 f.name: getattr(self.params, f.name)
                 for f in dataclasses.fields(self.params)
@@ -643,13 +589,6 @@ def replay(log: ReplayLog, params: ControllerParams | None = None) -> ReplayResu
         rear=_diff(got_r, log.tau_r, compared),
         wall_s=wall,
     )
-
-
-def load_params_file(path: str | Path) -> ControllerParams:
-    """A control.toml-style file (table ``[controller]``), as ``--config`` takes it."""
-    from roller_rig.control.cascade import load_controller_params
-
-    return load_controller_params(path)
 
 
 def plot_torques(results: Sequence[tuple[str, ReplayResult]], path: str | Path) -> None:

@@ -13,9 +13,14 @@ import pytest
 
 from roller_rig.rig.cli import main
 from roller_rig.rig.recording import reader as logread
+from roller_rig.rig.recording.catalogue import TransitionChannel
 from roller_rig.rig.recording.recorder import Field, Recorder, RecorderConfig
 
 T0 = 1_436_509_052_249_713_000  # the candump example's time [ns]
+
+class _Transitions(TransitionChannel):
+    topic = "/rig/state/transitions"
+
 
 FRAMES = [
     # (channel, dt_ns, id, fd, ext, brs, esi, data)
@@ -45,7 +50,7 @@ def _record(path: Path) -> int:
         "rig.Laser",
         [Field("y_f", unit="m"), Field("ok", "boolean"), Field("n", "integer")],
     )
-    tr = rec.register_transition_channel()
+    tr = _Transitions.register(rec)
     rec.start(path)
     for ch, dt, can_id, fd, ext, brs, esi, data in FRAMES:
         rec.push_frame(

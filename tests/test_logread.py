@@ -9,17 +9,26 @@ import pytest
 
 from roller_rig.rig.errors import LogFormatError
 from roller_rig.rig.recording import reader as logread
+from roller_rig.rig.recording.catalogue import FaultChannel, TransitionChannel
 from roller_rig.rig.recording.recorder import SUMMARY_METADATA, Field, Recorder, RecorderConfig
 
 T0 = time.monotonic_ns()  # the producers' clock [ns]
+
+
+class _Transitions(TransitionChannel):
+    topic = "/rig/state/transitions"
+
+
+class _Faults(FaultChannel):
+    topic = "/rig/faults"
 
 
 def _small_recording(path: Path, n: int = 400) -> list[tuple[int, float]]:
     rec = Recorder(RecorderConfig(chunk_size=1024))
     cid = rec.register_channel("/a", "t.A", [Field("i", "integer"), "x"])
     fid = rec.register_frame_channel("/can/rx")
-    tid = rec.register_transition_channel()
-    flt = rec.register_fault_channel()
+    tid = _Transitions.register(rec)
+    flt = _Faults.register(rec)
     rec.start(path)
     sent = []
     for i in range(n):
@@ -143,7 +152,7 @@ def test_the_index_path_gives_what_the_library_reader_gives(tmp_path: Path) -> N
     fix = rec.register_fixed_channel("/f", "rig/msg/F", fields)
     other = rec.register_channel("/j", "t.J", ["x", "y"])
     fid = rec.register_frame_channel("/can/rx")
-    tid = rec.register_transition_channel()
+    tid = _Transitions.register(rec)
     path = tmp_path / "mix.mcap"
     rec.start(path)
     for i in range(3000):

@@ -131,7 +131,7 @@ class RecorderStatus:
 
 
 RECORDER_THREAD_STACK_BYTES: Final = 512 * 1024
-"""Stack of the recorder's own thread (shipper or writer) [bytes]. The default is the
+"""Stack of the recorder's shipper thread [bytes]. The default is the
 stack ulimit, 8 MiB here, and under the daemon's ``mlockall(MCL_FUTURE)`` the kernel
 populates and locks all of it when the thread starts, milliseconds of work under the
 process's memory lock. The thread needs little: pickle, orjson and the mcap
@@ -198,8 +198,7 @@ class Recorder:
         self.config = config if config is not None else RecorderConfig()
         self._dbc_text = dbc_text
         self._resolved_config = resolved_config
-        self._specs: list[ChannelSpec | None] = [None]  # index = channel id (ids start at 1)
-        self._topics: set[str] = set()
+        self._specs: list[ChannelSpec] = []  # channel id = index + 1
         self._queue: collections.deque[tuple[int, int, tuple[Any, ...]]] = collections.deque()
         self._phase: tuple[Callable[[], int], int] | None = None
         self._capacity = self.config.queue_capacity
@@ -224,8 +223,7 @@ class Recorder:
         the next set-up (see :meth:`start`); None when there is none."""
         self.ship_rt_results: tuple[RtResult, ...] = ()
         """What the operating system said to the shipper thread's real-time settings
-        (see :meth:`align_to_loop`); empty until a recording with the writer process
-        has started."""
+        (see :meth:`align_to_loop`); empty until a recording has started."""
 
     # ------------------------------------------------------------------ set-up
     def _add_spec(
@@ -242,16 +240,28 @@ class Recorder:
             raise InitializationError(f"channel {topic!r}: register channels before start()")
         if not TOPIC_RE.match(topic):
             raise InitializationError(f"channel topic {topic!r} is not a valid topic name")
-        if topic in self._topics or topic == RECORDER_STATUS_TOPIC:
+        if topic == RECORDER_STATUS_TOPIC or any(s.topic == topic for s in self._specs):
             raise InitializationError(f"channel topic {topic!r} is registered twice")
         if not schema_name:
             raise InitializationError(f"channel {topic!r}: empty schema name")
-        cid = len(self._specs)
+        cid = len(self._specs) + 1
         self._specs.append(
             ChannelSpec(cid, topic, schema_name, schema, fields, kind, dict(metadata), layout)
         )
-        self._topics.add(topic)
         return cid
+
+    @staticmethod
+    def _field_names(topic: str, fields: Sequence[Field]) -> tuple[str, ...]:
+        """The names of ``fields``, checked: at least one, valid, no duplicate."""
+        names = tuple(f.name for f in fields)
+        if not names:
+            raise InitializationError(f"channel {topic!r}: no fields")
+        for name in names:
+            if not FIELD_RE.match(name):
+                raise InitializationError(f"channel {topic!r}: bad field name {name!r}")
+        if len(set(names)) != len(names):
+            raise InitializationError(f"channel {topic!r}: duplicate field names in {names}")
+        return names
 
     def register_channel(
         self,
@@ -270,19 +280,13 @@ class Recorder:
         plots ``/topic.field`` directly.
         """
         specs = [f if isinstance(f, Field) else Field(f) for f in fields]
-        if not specs:
-            raise InitializationError(f"channel {topic!r}: no fields")
-        names = tuple(f.name for f in specs)
+        names = self._field_names(topic, specs)
         for f in specs:
-            if not FIELD_RE.match(f.name):
-                raise InitializationError(f"channel {topic!r}: bad field name {f.name!r}")
             if f.type not in JSON_TYPES:
                 raise InitializationError(
                     f"channel {topic!r}: field {f.name!r} has type {f.type!r}, "
                     f"expected one of {', '.join(JSON_TYPES)}"
                 )
-        if len(set(names)) != len(names):
-            raise InitializationError(f"channel {topic!r}: duplicate field names in {names}")
         schema = record_schema(schema_name, specs, description)
         return self._add_spec(topic, schema_name, schema, names, "record", metadata or {})
 
@@ -303,14 +307,7 @@ class Recorder:
         (:func:`rig.recording.reader.read_fixed`). A value tuple of the wrong length
         or type is counted invalid.
         """
-        names = tuple(f.name for f in fields)
-        if not names:
-            raise InitializationError(f"channel {topic!r}: no fields")
-        for f in fields:
-            if not FIELD_RE.match(f.name):
-                raise InitializationError(f"channel {topic!r}: bad field name {f.name!r}")
-        if len(set(names)) != len(names):
-            raise InitializationError(f"channel {topic!r}: duplicate field names in {names}")
+        names = self._field_names(topic, fields)
         try:
             layout = fixed_layout(schema_name, fields)
         except ValueError as exc:
@@ -341,32 +338,10 @@ class Recorder:
             {"bus": bus, "direction": direction},
         )
 
-    def register_transition_channel(self, topic: str = "/rig/state/transitions") -> int:
-        """Register a state-transition channel: push (from_state, to_state, reason)."""
-        return self.register_channel(
-            topic,
-            TRANSITION_SCHEMA,
-            [
-                Field("from_state", "string"),
-                Field("to_state", "string"),
-                Field("reason", "string"),
-            ],
-            description="A transition of the safety state machine",
-        )
-
-    def register_fault_channel(self, topic: str = "/rig/faults") -> int:
-        """Register a fault channel: push (code, message)."""
-        return self.register_channel(
-            topic,
-            FAULT_SCHEMA,
-            [Field("code", "string"), Field("message", "string")],
-            description="A fault raised by a watchdog or a driver",
-        )
-
     @property
     def channels(self) -> tuple[ChannelSpec, ...]:
         """The registered channels, in id order."""
-        return tuple(s for s in self._specs if s is not None)
+        return tuple(self._specs)
 
     # ------------------------------------------------------------------ hot path
     def push(self, channel_id: int, t_ns: int, values: tuple[Any, ...]) -> bool:
@@ -403,29 +378,20 @@ class Recorder:
         ``dlc`` is the data length in bytes. A ``bytearray`` is copied (the caller may
         reuse its buffer); ``bytes`` are kept as they are.
         """
-        if not self._accepting:
-            return False
-        queue = self._queue
-        if len(queue) >= self._capacity:
-            self._dropped += 1
-            return False
-        queue.append(
+        return self.push(
+            channel_id,
+            t_ns,
             (
-                channel_id,
-                t_ns,
-                (
-                    can_id,
-                    is_fd,
-                    is_extended,
-                    is_error,
-                    bitrate_switch,
-                    error_state_indicator,
-                    dlc,
-                    bytes(data_bytes),
-                ),
-            )
+                can_id,
+                is_fd,
+                is_extended,
+                is_error,
+                bitrate_switch,
+                error_state_indicator,
+                dlc,
+                bytes(data_bytes),
+            ),
         )
-        return True
 
     # ------------------------------------------------------------------ control
     def make_path(self, tag: str | None = None, now: datetime | None = None) -> Path:
@@ -499,7 +465,7 @@ class Recorder:
         with self._lock:
             if self._thread is not None and self._thread.is_alive():
                 raise OperationError(f"already recording to {self._path}")
-            if len(self._specs) == 1:
+            if not self._specs:
                 raise InitializationError("no channel registered before start()")
             if dbc_text is not None:
                 self._dbc_text = dbc_text
@@ -542,32 +508,14 @@ class Recorder:
         if not loop_cpus or not hasattr(os, "sched_setaffinity"):
             return ()
         others = sorted(os.sched_getaffinity(0) - loop_cpus)
-        key = "cpu_affinity"
-        if not others:
-            return (
-                RtResult(
-                    key,
-                    False,
-                    f"recorder writer process shares the loop's CPUs "
-                    f"{sorted(loop_cpus)}: no other CPU is allowed",
-                ),
-            )
-        try:
-            os.sched_setaffinity(pid, others)
-        except OSError as exc:
-            return (
-                RtResult(
-                    key, False, f"recorder writer process not moved off the loop's CPUs: {exc}"
-                ),
-            )
-        return (
-            RtResult(
-                key,
-                True,
-                f"recorder writer process pinned to CPUs {others}, off "
-                f"the loop's {sorted(loop_cpus)}",
-            ),
-        )
+        ok, what = False, f"shares the loop's CPUs {sorted(loop_cpus)}: no other CPU is allowed"
+        if others:
+            try:
+                os.sched_setaffinity(pid, others)
+                ok, what = True, f"pinned to CPUs {others}, off the loop's {sorted(loop_cpus)}"
+            except OSError as exc:
+                what = f"not moved off the loop's CPUs: {exc}"
+        return (RtResult("cpu_affinity", ok, f"recorder writer process {what}"),)
 
     def _spawn_writer(self, context: FileContext) -> tuple[subprocess.Popen[bytes], Connection]:
         """The writer process for a new recording, sent its set-up: the idle one of the
@@ -685,7 +633,7 @@ class Recorder:
 
     # ------------------------------------------------------------------ shipper thread
     def _ship(self, proc: subprocess.Popen[bytes], link: Connection) -> None:
-        """The shipper thread (writer process mode): batches of queued tuples go to the
+        """The shipper thread: batches of queued tuples go to the
         writer process, its counter reports come back into :meth:`status`."""
         queue = self._queue
         popleft = queue.popleft
@@ -731,16 +679,14 @@ class Recorder:
 
     def _pickle_batch(self, items: list[tuple[int, int, tuple[Any, ...]]]) -> bytes:
         """One batch message; a tuple that cannot be pickled is counted invalid."""
-        dumps = pickle.dumps
+        head = ("batch", self._dropped, len(self._queue), *self._loop_phase())
         try:
-            return dumps(
-                ("batch", self._dropped, len(self._queue), *self._loop_phase(), items), protocol=5
-            )
+            return pickle.dumps((*head, items), protocol=5)
         except Exception:
             good = []
             for item in items:
                 try:
-                    dumps(item, protocol=5)
+                    pickle.dumps(item, protocol=5)
                 except Exception as exc:  # a bad message is counted, not fatal
                     self._ship_invalid += 1
                     self._ship_last_invalid = (
@@ -749,9 +695,7 @@ class Recorder:
                     )
                     continue
                 good.append(item)
-            return dumps(
-                ("batch", self._dropped, len(self._queue), *self._loop_phase(), good), protocol=5
-            )
+            return pickle.dumps((*head, good), protocol=5)
 
     def _take_report(self, msg: Any) -> str:
         """Copy a writer process report into the counters; returns its state."""

@@ -184,33 +184,27 @@ class _Scan:
                         f"file ends inside a record at byte {fh.tell()} ({_describe(exc)})"
                     )
                     return
+                inner = [record]
                 if isinstance(record, Chunk):
                     try:
                         inner = breakup_chunk(record, validate_crc=True)
                     except Exception as exc:  # cut-off chunk: decompression or CRC fails
                         self.truncated_reason = f"last chunk is incomplete ({_describe(exc)})"
                         return
-                    for r in inner:
-                        if isinstance(r, Schema):
-                            self.schemas[r.id] = r
-                        elif isinstance(r, Channel):
-                            self.channels[r.id] = r
-                            yield r
-                        elif isinstance(r, Message):
-                            yield r
-                elif isinstance(record, Schema):
-                    self.schemas[record.id] = record
-                elif isinstance(record, Channel):
-                    self.channels[record.id] = record
-                    yield record
-                elif isinstance(record, Message):
-                    yield record
-                elif isinstance(record, Metadata):
-                    self.metadata[record.name] = dict(record.metadata)
-                elif isinstance(record, Attachment):
-                    self.attachments[record.name] = record
-                elif isinstance(record, Footer):
-                    self.complete = True
+                for r in inner:
+                    if isinstance(r, Schema):
+                        self.schemas[r.id] = r
+                    elif isinstance(r, Channel):
+                        self.channels[r.id] = r
+                        yield r
+                    elif isinstance(r, Message):
+                        yield r
+                    elif isinstance(r, Metadata):
+                        self.metadata[r.name] = dict(r.metadata)
+                    elif isinstance(r, Attachment):
+                        self.attachments[r.name] = r
+                    elif isinstance(r, Footer):
+                        self.complete = True
             if not self.complete and not self.truncated_reason:
                 self.truncated_reason = "file has no footer"
 
@@ -259,17 +253,14 @@ def _rows(layout: FixedLayout, joined: bytes, topic: str, path: Path) -> npt.NDA
     return np.frombuffer(joined, dtype=layout.dtype)
 
 
-def _decode_in(scan: _Scan, data: bytes, ch: Channel) -> dict[str, Any]:
+def _decode(scan: _Scan, data: bytes, ch: Channel) -> dict[str, Any]:
     """One message as a dict: JSON, or a fixed-layout CDR message field by field."""
+    path = scan.path
     if ch.message_encoding == "cdr":
-        row = _rows(_layout(scan, ch), bytes(data), ch.topic, scan.path)
+        row = _rows(_layout(scan, ch), bytes(data), ch.topic, path)
         if row.size != 1:
-            raise LogFormatError(f"{scan.path}: a message of {ch.topic!r} is not one row")
+            raise LogFormatError(f"{path}: a message of {ch.topic!r} is not one row")
         return {f: row[f][0].item() for f in row.dtype.names or ()}
-    return _decode(data, ch, scan.path)
-
-
-def _decode(data: bytes, ch: Channel, path: Path) -> dict[str, Any]:
     if ch.message_encoding != "json":
         raise LogFormatError(
             f"{path}: topic {ch.topic!r} has encoding {ch.message_encoding!r}, not json"
@@ -419,7 +410,7 @@ def _scan_indexed(path: Path, cols: dict[str, dict[str, str]]) -> LogScan | None
                 if msgs is None:
                     return None
                 for t, data in zip(msgs[0].tolist(), msgs[1], strict=True):
-                    specials.on_message(kind, ch.topic, t, _decode(data, ch, path))
+                    specials.on_message(kind, ch.topic, t, _decode(scan, data, ch))
         except (FixedLayoutMismatch, McapError):
             return None  # the walk reads it and says what is wrong
     stats = summary.statistics
@@ -493,7 +484,7 @@ def _scan_walk(
             continue
         for sink in wanted_ids.get(rec.channel_id, ()):
             ch = scan.channels[rec.channel_id]
-            sink.append(LogMessage(ch.topic, rec.log_time, _decode_in(scan, rec.data, ch)))
+            sink.append(LogMessage(ch.topic, rec.log_time, _decode(scan, rec.data, ch)))
         raw = fixed_ids.get(rec.channel_id)
         if raw is not None:
             raw[0].append(rec.log_time)
@@ -508,7 +499,7 @@ def _scan_walk(
         kind = specials.kind.get(rec.channel_id)
         if kind is not None:
             ch = scan.channels[rec.channel_id]
-            specials.on_message(kind, ch.topic, rec.log_time, _decode_in(scan, rec.data, ch))
+            specials.on_message(kind, ch.topic, rec.log_time, _decode(scan, rec.data, ch))
     present = {ch.topic for ch in scan.channels.values()}
     columns: dict[str, TopicColumns] = {}
     for t, fields in cols.items():
@@ -609,12 +600,16 @@ def iter_messages(path: str | Path, topic: str | None = None) -> Iterator[LogMes
         ch = scan.channels.get(rec.channel_id)
         if ch is None or (topic is not None and ch.topic != topic):
             continue
-        yield LogMessage(ch.topic, rec.log_time, _decode_in(scan, rec.data, ch))
+        yield LogMessage(ch.topic, rec.log_time, _decode(scan, rec.data, ch))
     if not seen:
-        raise LogFormatError(
-            f"{scan.path}: no topic {topic!r}; topics are "
-            f"{', '.join(sorted(c.topic for c in scan.channels.values())) or 'none'}"
-        )
+        raise _no_topic(scan, topic)
+
+
+def _no_topic(scan: _Scan, topic: str | None) -> LogFormatError:
+    return LogFormatError(
+        f"{scan.path}: no topic {topic!r}; topics are "
+        f"{', '.join(sorted(c.topic for c in scan.channels.values())) or 'none'}"
+    )
 
 
 def iter_frames(path: str | Path, topic: str | None = None) -> Iterator[CanFrameRecord]:
@@ -635,7 +630,7 @@ def iter_frames(path: str | Path, topic: str | None = None) -> Iterator[CanFrame
         if rec.channel_id not in frame_ids:
             continue
         ch = scan.channels[rec.channel_id]
-        obj = _decode_in(scan, rec.data, ch)
+        obj = _decode(scan, rec.data, ch)
         try:
             yield CanFrameRecord(
                 topic=ch.topic,
@@ -679,15 +674,12 @@ def load_topic(path: str | Path, topic: str) -> dict[str, npt.NDArray[Any]]:
         if rec.channel_id != cid:
             continue
         assert fields is not None
-        obj = _decode_in(scan, rec.data, scan.channels[rec.channel_id])
+        obj = _decode(scan, rec.data, scan.channels[rec.channel_id])
         times.append(rec.log_time)
         for f in fields:
             columns[f].append(obj.get(f))
     if cid is None:
-        raise LogFormatError(
-            f"{scan.path}: no topic {topic!r}; topics are "
-            f"{', '.join(sorted(c.topic for c in scan.channels.values())) or 'none'}"
-        )
+        raise _no_topic(scan, topic)
     out: dict[str, npt.NDArray[Any]] = {"t_ns": np.asarray(times, dtype=np.int64)}
     for f, values in columns.items():
         out[f] = _column(values)

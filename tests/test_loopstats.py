@@ -7,7 +7,7 @@ import threading
 import numpy as np
 import pytest
 
-from roller_rig.rig.runtime.stats import LoopStats, check_warnings, summarise
+from roller_rig.rig.runtime.stats import LoopStats, check_warnings
 
 
 def test_summary_is_none_before_the_first_cycle() -> None:
@@ -108,30 +108,6 @@ def test_summary_while_another_thread_records() -> None:
     finally:
         stop.set()
         th.join()
-
-
-def test_summarise_refuses_mismatched_or_empty_arrays() -> None:
-    def call(n: int, n_read: int) -> None:
-        a = np.zeros(n, np.int64)
-        summarise(
-            period_ns=a,
-            lateness_ns=a,
-            read_ns=a[:n_read],
-            update_ns=a,
-            write_ns=a,
-            period_nominal_s=1e-3,
-            overruns_window=0,
-            skipped_window=0,
-            overrun_window=1,
-            cycles=0,
-            overruns_total=0,
-            skipped_total=0,
-        )
-
-    with pytest.raises(ValueError, match="read_ns has 2 samples"):
-        call(3, 2)
-    with pytest.raises(ValueError, match="no samples"):
-        call(0, 0)
 
 
 def test_warnings_past_the_thresholds() -> None:

@@ -209,6 +209,7 @@ class LoopStats:
         """Statistics of the most recent cycles, or None before the first cycle.
 
         Safe to call from any thread while the loop runs (see the module docstring).
+        The period std is the population standard deviation (ddof = 0).
         """
         cycles = self.cycles
         overruns_total = self.overruns_total
@@ -218,18 +219,28 @@ class LoopStats:
         if cycles == 0:
             return None
         n = min(cycles, self.stats_window)
-        period = _view(self._period, n).copy()
-        lateness = _view(self._lateness, n).copy()
+        period = _view(self._period, n).astype(np.float64) * _NS
+        lateness = _view(self._lateness, n).astype(np.float64) * _NS
         read = _view(self._read, n).copy()
         update = _view(self._update, n).copy()
         write = _view(self._write, n).copy()
-        return summarise(
-            period_ns=period,
-            lateness_ns=lateness,
-            read_ns=read,
-            update_ns=update,
-            write_ns=write,
+        p50, p99 = np.percentile(lateness, [50.0, 99.0])
+        return LoopStatsSummary(
+            samples=n,
             period_nominal_s=self.period_nominal_s,
+            period_mean_s=float(period.mean()),
+            period_std_s=float(period.std()),
+            period_min_s=float(period.min()),
+            period_max_s=float(period.max()),
+            lateness_p50_s=float(p50),
+            lateness_p99_s=float(p99),
+            lateness_max_s=float(lateness.max()),
+            read_mean_s=float(read.mean()) * _NS,
+            read_max_s=float(read.max()) * _NS,
+            update_mean_s=float(update.mean()) * _NS,
+            update_max_s=float(update.max()) * _NS,
+            write_mean_s=float(write.mean()) * _NS,
+            write_max_s=float(write.max()) * _NS,
             overruns_window=overruns_window,
             skipped_window=skipped_window,
             overrun_window=self.overrun_window,
@@ -237,64 +248,6 @@ class LoopStats:
             overruns_total=overruns_total,
             skipped_total=skipped_total,
         )
-
-
-def summarise(
-    *,
-    period_ns: npt.NDArray[np.int64],
-    lateness_ns: npt.NDArray[np.int64],
-    read_ns: npt.NDArray[np.int64],
-    update_ns: npt.NDArray[np.int64],
-    write_ns: npt.NDArray[np.int64],
-    period_nominal_s: float,
-    overruns_window: int,
-    skipped_window: int,
-    overrun_window: int,
-    cycles: int,
-    overruns_total: int,
-    skipped_total: int,
-) -> LoopStatsSummary:
-    """Compute a :class:`LoopStatsSummary` from per-cycle samples in ns (any order).
-
-    The period std is the population standard deviation (ddof = 0).
-    """
-    n = len(period_ns)
-    if n == 0:
-        raise ValueError("no samples to summarise")
-    for name, arr in (
-        ("lateness_ns", lateness_ns),
-        ("read_ns", read_ns),
-        ("update_ns", update_ns),
-        ("write_ns", write_ns),
-    ):
-        if len(arr) != n:
-            raise ValueError(f"{name} has {len(arr)} samples, period_ns has {n}")
-    period = period_ns.astype(np.float64) * _NS
-    lateness = lateness_ns.astype(np.float64) * _NS
-    p50, p99 = np.percentile(lateness, [50.0, 99.0])
-    return LoopStatsSummary(
-        samples=n,
-        period_nominal_s=period_nominal_s,
-        period_mean_s=float(period.mean()),
-        period_std_s=float(period.std()),
-        period_min_s=float(period.min()),
-        period_max_s=float(period.max()),
-        lateness_p50_s=float(p50),
-        lateness_p99_s=float(p99),
-        lateness_max_s=float(lateness.max()),
-        read_mean_s=float(read_ns.mean()) * _NS,
-        read_max_s=float(read_ns.max()) * _NS,
-        update_mean_s=float(update_ns.mean()) * _NS,
-        update_max_s=float(update_ns.max()) * _NS,
-        write_mean_s=float(write_ns.mean()) * _NS,
-        write_max_s=float(write_ns.max()) * _NS,
-        overruns_window=overruns_window,
-        skipped_window=skipped_window,
-        overrun_window=overrun_window,
-        cycles=cycles,
-        overruns_total=overruns_total,
-        skipped_total=skipped_total,
-    )
 
 
 def check_warnings(

@@ -195,38 +195,19 @@ class McapFile:
                 compression_threads=0,
             ),
         )
-        for spec in self.specs:
-            if spec.layout is not None:
-                encoding, data, message_encoding = "ros2msg", spec.layout.ros2msg, "cdr"
-            else:
-                encoding, data = "jsonschema", json.dumps(spec.schema, sort_keys=False)
-                message_encoding = "json"
-            meta = dict(spec.metadata)
-            meta["fields"] = ",".join(spec.fields)
-            self.channels.append(
-                foxglove.Channel(
-                    spec.topic,
-                    schema=foxglove.Schema(
-                        name=spec.schema_name, encoding=encoding, data=data.encode()
-                    ),
-                    message_encoding=message_encoding,
-                    context=self.fox,
-                    metadata=meta,
-                )
+        self.channels.extend(self._channel(spec) for spec in self.specs)
+        self.status = self._channel(
+            ChannelSpec(
+                0,
+                RECORDER_STATUS_TOPIC,
+                RECORDER_STATUS_SCHEMA,
+                record_schema(
+                    RECORDER_STATUS_SCHEMA, RECORDER_STATUS_FIELDS, "The recorder's own counters"
+                ),
+                tuple(f.name for f in RECORDER_STATUS_FIELDS),
+                "record",
+                {},
             )
-        status_schema = record_schema(
-            RECORDER_STATUS_SCHEMA, RECORDER_STATUS_FIELDS, "The recorder's own counters"
-        )
-        self.status = foxglove.Channel(
-            RECORDER_STATUS_TOPIC,
-            schema=foxglove.Schema(
-                name=RECORDER_STATUS_SCHEMA,
-                encoding="jsonschema",
-                data=json.dumps(status_schema).encode(),
-            ),
-            message_encoding="json",
-            context=self.fox,
-            metadata={"fields": ",".join(f.name for f in RECORDER_STATUS_FIELDS)},
         )
         now_mono = time.monotonic_ns()
         now_wall = time.time_ns()
@@ -267,6 +248,22 @@ class McapFile:
         self.sink.check()
         self.c.bytes = self.stream.tell()
 
+    def _channel(self, spec: ChannelSpec) -> Any:
+        """The SDK channel of ``spec``: ros2msg schema and CDR messages for a fixed
+        layout, else JSON Schema and JSON; metadata ``fields`` lists the field names."""
+        if spec.layout is not None:
+            encoding, data, message_encoding = "ros2msg", spec.layout.ros2msg, "cdr"
+        else:
+            encoding, data = "jsonschema", json.dumps(spec.schema, sort_keys=False)
+            message_encoding = "json"
+        return foxglove.Channel(
+            spec.topic,
+            schema=foxglove.Schema(name=spec.schema_name, encoding=encoding, data=data.encode()),
+            message_encoding=message_encoding,
+            context=self.fox,
+            metadata={**spec.metadata, "fields": ",".join(spec.fields)},
+        )
+
     def write(self, cid: int, t_ns: int, values: tuple[Any, ...]) -> None:
         """Encode and add one message stamped ``t_ns`` (``time.monotonic_ns`` clock),
         logged at Unix epoch ``t_ns + epoch_offset_ns``; a bad one is counted in
@@ -295,8 +292,6 @@ class McapFile:
         self.last_t_ns = t_ns
         self.chunk_bytes += MESSAGE_RECORD_OVERHEAD + len(data)
         if self.chunk_bytes >= self.config.chunk_size:
-            if self.gap is not None:
-                self.gap()
             self._close_chunk()
 
     def tick(self, dropped: int, queue_depth: int) -> None:
@@ -308,8 +303,6 @@ class McapFile:
             self._write_status(dropped, queue_depth)
             self.last_status = now
         if self.chunk_bytes and now - self.last_flush >= cfg.flush_interval_s:
-            if self.gap is not None:
-                self.gap()
             self._close_chunk()
 
     def next_tick_s(self) -> float:
@@ -322,7 +315,10 @@ class McapFile:
         return max(0.0, due - now)
 
     def _close_chunk(self) -> None:
-        """Close the open chunk and hand it to the OS (and to disk when fsync is on)."""
+        """Close the open chunk (in the loop's gap) and hand it to the OS (and to disk
+        when fsync is on)."""
+        if self.gap is not None:
+            self.gap()
         self.writer.flush()
         self.sink.check()
         if self.config.fsync:

@@ -43,7 +43,7 @@ FAULT_SCHEMA: Final = "rig.Fault"
 RECORDER_STATUS_SCHEMA: Final = "rig.RecorderStatus"
 """Schema name of the recorder's own status channel."""
 RECORDER_STATUS_TOPIC: Final = "/rig/recorder/status"
-"""Topic of the recorder's own status channel, written by the writer thread."""
+"""Topic of the recorder's own status channel, written by the writer process."""
 RECORDING_METADATA: Final = "rig.recording"
 """Metadata record written at start: clocks, host, tag, file name."""
 CONFIG_METADATA: Final = "rig.config"
@@ -118,13 +118,16 @@ JSON_ENCODER: Final = json.JSONEncoder(
 )
 
 
+def _field_text(f: Field) -> str:
+    """A field's description with its unit: ``description [unit]``."""
+    return f"{f.description} [{f.unit}]".strip() if f.unit else f.description
+
+
 def record_schema(schema_name: str, fields: Sequence[Field], description: str) -> dict[str, Any]:
     props: dict[str, Any] = {}
     for f in fields:
         prop: dict[str, Any] = {"type": f.type}
-        text = f.description
-        if f.unit:
-            text = f"{text} [{f.unit}]".strip()
+        text = _field_text(f)
         if text:
             prop["description"] = text
         props[f.name] = prop
@@ -310,9 +313,7 @@ def fixed_layout(schema_name: str, fields: Sequence[Field]) -> FixedLayout:
         pos += size
         names.append(f.name)
         types.append(ros_type)
-        text = f.description
-        if f.unit:
-            text = f"{text} [{f.unit}]".strip()
+        text = _field_text(f)
         lines.append(f"{ros_type} {f.name}" + (f"  # {text}" if text else ""))
     assert struct.calcsize(fmt) == pos
     return FixedLayout(

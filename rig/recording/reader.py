@@ -337,7 +337,7 @@ def scan_log(
         indexed = _scan_indexed(Path(path), cols)
         if indexed is not None:
             return indexed
-    return _scan_walk(path, topics, cols)
+    return _scan_walk(_Scan(path), topics, cols)
 
 
 def _fixed_columns(
@@ -456,11 +456,8 @@ class _Specials:
             self.faults.append(LogMessage(topic, log_time, obj))
 
 
-def _scan_walk(
-    path: str | Path, topics: Collection[str], cols: dict[str, dict[str, str]]
-) -> LogScan:
+def _scan_walk(scan: _Scan, topics: Collection[str], cols: dict[str, dict[str, str]]) -> LogScan:
     """scan_log record by record with the library's StreamReader (any file)."""
-    scan = _Scan(path)
     want = set(topics)
     collected: dict[str, list[LogMessage]] = {t: [] for t in want}
     col_msgs: dict[str, list[LogMessage]] = {t: [] for t in cols}
@@ -660,29 +657,15 @@ def load_topic(path: str | Path, topic: str) -> dict[str, npt.NDArray[Any]]:
     for NaN and infinities, becomes NaN), booleans bool, anything else an object array.
     """
     scan = _Scan(path)
-    fields: tuple[str, ...] | None = None
-    times: list[int] = []
-    columns: dict[str, list[Any]] = {}
-    cid: int | None = None
-    for rec in scan.records():
-        if isinstance(rec, Channel):
-            if rec.topic == topic and cid is None:  # the summary repeats channels
-                cid = rec.id
-                fields = scan.channel_info(rec).fields
-                columns = {f: [] for f in fields}
-            continue
-        if rec.channel_id != cid:
-            continue
-        assert fields is not None
-        obj = _decode(scan, rec.data, scan.channels[rec.channel_id])
-        times.append(rec.log_time)
-        for f in fields:
-            columns[f].append(obj.get(f))
-    if cid is None:
+    msgs = _scan_walk(scan, [topic], {}).messages[topic]
+    chan = next((c for c in scan.channels.values() if c.topic == topic), None)
+    if chan is None:
         raise _no_topic(scan, topic)
-    out: dict[str, npt.NDArray[Any]] = {"t_ns": np.asarray(times, dtype=np.int64)}
-    for f, values in columns.items():
-        out[f] = _column(values)
+    out: dict[str, npt.NDArray[Any]] = {
+        "t_ns": np.asarray([m.log_time_ns for m in msgs], dtype=np.int64)
+    }
+    for f in scan.channel_info(chan).fields:
+        out[f] = _column([m.data.get(f) for m in msgs])
     return out
 
 

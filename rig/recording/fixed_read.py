@@ -90,6 +90,12 @@ def _chunks(
     return out
 
 
+def _times(chunks: list[tuple[bytes, npt.NDArray[Any]]]) -> npt.NDArray[np.int64]:
+    """The log times of the index entries of ``chunks``, in file order [ns]."""
+    times = [e["t"] for _, e in chunks]
+    return np.concatenate(times).astype(np.int64) if times else np.zeros(0, dtype=np.int64)
+
+
 def _message_at(data: bytes, at: int) -> bytes:
     """The payload of the Message record at byte ``at`` of a chunk's records."""
     if data[at : at + 1] != bytes((_OPCODE_MESSAGE,)):
@@ -108,10 +114,7 @@ def channel_messages(
     chunks = _chunks(stream, summary, channel_id)
     if chunks is None:
         return None
-    payloads = [_message_at(data, o) for data, e in chunks for o in e["o"].tolist()]
-    times = [e["t"] for _, e in chunks]
-    t = np.concatenate(times).astype(np.int64) if times else np.zeros(0, dtype=np.int64)
-    return t, payloads
+    return _times(chunks), [_message_at(data, o) for data, e in chunks for o in e["o"].tolist()]
 
 
 def fixed_payloads(
@@ -137,6 +140,4 @@ def fixed_payloads(
         raise FixedLayoutMismatch(
             f"a message of channel {channel_id} is not a {size}-byte fixed-layout message"
         )
-    times = [e["t"] for _, e in chunks]
-    t = np.concatenate(times).astype(np.int64) if times else np.zeros(0, dtype=np.int64)
-    return t, recs[:, _MESSAGE_HEAD:].tobytes()
+    return _times(chunks), recs[:, _MESSAGE_HEAD:].tobytes()

@@ -418,18 +418,13 @@ def _scan_indexed(path: Path, cols: dict[str, dict[str, str]]) -> LogScan | None
     for cid, n in stats.channel_message_counts.items():
         lo, hi = ranges.get(cid, (0, 0))
         counts[cid] = (n, lo, hi)
-    info = _finish(scan, counts, specials, {}, columns, {}).info
+    done = _finish(scan, counts, specials, {}, columns)
     info = dataclasses.replace(
-        info,
+        done.info,
         start_ns=stats.message_start_time if stats.message_count else 0,
         end_ns=stats.message_end_time if stats.message_count else 0,
     )
-    return LogScan(
-        info=info,
-        messages={},
-        attachments={k: bytes(v.data) for k, v in scan.attachments.items()},
-        columns=columns,
-    )
+    return dataclasses.replace(done, info=info)
 
 
 class _Specials:
@@ -508,14 +503,7 @@ def _scan_walk(scan: _Scan, topics: Collection[str], cols: dict[str, dict[str, s
             )
         elif t in present:
             columns[t] = _columns_of(scan.path, t, col_msgs[t], fields)
-    return _finish(
-        scan,
-        counts,
-        specials,
-        collected,
-        columns,
-        {k: bytes(v.data) for k, v in scan.attachments.items()},
-    )
+    return _finish(scan, counts, specials, collected, columns)
 
 
 def _finish(
@@ -524,7 +512,6 @@ def _finish(
     specials: _Specials,
     collected: dict[str, list[LogMessage]],
     columns: dict[str, TopicColumns],
-    attachments: dict[str, bytes],
 ) -> LogScan:
     channels = []
     for cid, ch in sorted(scan.channels.items()):
@@ -559,6 +546,7 @@ def _finish(
         transitions=tuple(specials.transitions),
         faults=tuple(specials.faults),
     )
+    attachments = {k: bytes(v.data) for k, v in scan.attachments.items()}
     return LogScan(info=log_info, messages=collected, attachments=attachments, columns=columns)
 
 

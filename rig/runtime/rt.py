@@ -292,25 +292,13 @@ class ThreadRaiser:
             if not name.startswith(TRANSPORT_THREADS):
                 continue
             self._done.add(tid)
+            ok, what = True, f"runs SCHED_FIFO priority {self.priority}"
             try:
                 os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(self.priority))
             except OSError as exc:
-                out.append(
-                    RtResult(
-                        "transport_threads",
-                        False,
-                        f"zenoh thread {name} not raised to "
-                        f"SCHED_FIFO {self.priority}: {_errno_text(exc.errno or 0)}",
-                    )
-                )
-                continue
-            out.append(
-                RtResult(
-                    "transport_threads",
-                    True,
-                    f"zenoh thread {name} runs SCHED_FIFO priority {self.priority}",
-                )
-            )
+                ok = False
+                what = f"not raised to SCHED_FIFO {self.priority}: {_errno_text(exc.errno or 0)}"
+            out.append(RtResult("transport_threads", ok, f"zenoh thread {name} {what}"))
         return out
 
 

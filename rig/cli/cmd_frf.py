@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 from pathlib import Path
 
 import numpy as np
+import numpy.typing as npt
 
 from roller_rig.rig.errors import RigError
 
@@ -97,34 +99,39 @@ def _from_log(args: argparse.Namespace) -> int:
     from roller_rig.rig.daemon.channels import Excitation, Laser, Torque
     from roller_rig.rig.errors import LogFormatError
     from roller_rig.rig.recording import reader as logread
-    from roller_rig.rig.tools.replay import params_from_log_config
+    from roller_rig.rig.tools.replay import log_config, params_from_log_config
 
     path = args.log
     u_name, y_name = Torque.tau_f.name, Laser.y_f.name
-    torque = logread.load_topic(path, Torque.topic)
-    laser = logread.load_topic(path, Laser.topic)
-    for name, arr, field in ((Torque.topic, torque, u_name), (Laser.topic, laser, y_name)):
-        if field not in arr:
-            raise LogFormatError(f"{path}: channel {name} has no field {field}")
-    topics = {c.topic: c for c in logread.read_info(path).channels}
     # the excitation used when present: an added chirp torque
     exc_topic, exc_field = Excitation.topic, Excitation.tau_f.name
     if args.excitation:
         exc_topic, _, exc_field = args.excitation.rpartition(".")
-        if not exc_topic or exc_topic not in topics:
-            raise LogFormatError(f"{path}: --excitation {args.excitation!r}: no channel "
-                                 f"{exc_topic!r} in the log")
+    wanted = [(Torque.topic, u_name), (Laser.topic, y_name), (exc_topic, exc_field)]
+    asked: dict[str, dict[str, str]] = {}
+    for topic, field in wanted:
+        asked.setdefault(topic, {})[field] = "float"
+    scan = logread.scan_log(path, columns=asked)  # one pass: the three columns, the config
+    topics = {c.topic: c for c in scan.info.channels}
+    if args.excitation and exc_topic not in topics:
+        raise LogFormatError(f"{path}: --excitation {args.excitation!r}: no channel "
+                             f"{exc_topic!r} in the log")
     use_r = exc_topic in topics
-    t = np.intersect1d(torque["t_ns"], laser["t_ns"])
-    r_all = None
-    if use_r:
-        ex = logread.load_topic(path, exc_topic)
-        if exc_field not in ex:
-            raise LogFormatError(f"{path}: channel {exc_topic} has no field {exc_field}")
-        t = np.intersect1d(t, ex["t_ns"])
-        r_all = np.asarray(ex[exc_field], dtype=float)[np.searchsorted(ex["t_ns"], t)]
-    u_all = np.asarray(torque[u_name], dtype=float)[np.searchsorted(torque["t_ns"], t)]
-    y_all = np.asarray(laser[y_name], dtype=float)[np.searchsorted(laser["t_ns"], t)]
+    used = wanted if use_r else wanted[:2]
+    for topic, field in used:
+        if topic not in topics:
+            raise LogFormatError(f"{path}: no topic {topic!r}; topics are "
+                                 f"{', '.join(sorted(topics)) or 'none'}")
+        if field not in topics[topic].fields:
+            raise LogFormatError(f"{path}: channel {topic} has no field {field}")
+    t = functools.reduce(np.intersect1d, [scan.columns[topic].t_ns for topic, _ in used])
+
+    def at(topic: str, field: str) -> npt.NDArray[np.float64]:
+        c = scan.columns[topic]
+        return c.values[field][np.searchsorted(c.t_ns, t)]
+
+    u_all, y_all = at(Torque.topic, u_name), at(Laser.topic, y_name)
+    r_all = at(exc_topic, exc_field) if use_r else None
     ok = np.isfinite(u_all) & np.isfinite(y_all)
     if r_all is not None:
         ok &= np.isfinite(r_all)
@@ -142,8 +149,7 @@ def _from_log(args: argparse.Namespace) -> int:
     if b - a < 64:
         raise LogFormatError(f"{path}: fewer than 64 consecutive cycles with a finite "
                              f"{u_name} and {y_name} ({b - a}); nothing to estimate")
-    config = json.loads(logread.read_attachment(path, "config.json"))
-    fs = params_from_log_config(config, str(path)).f_s
+    fs = params_from_log_config(log_config(path, scan), str(path)).f_s
     u = u_all[a:b]
     y = y_all[a:b]
     if float(np.std(u)) == 0.0:

@@ -213,7 +213,7 @@ def load_replay_log(path: str | Path) -> ReplayLog:
             name: scan.columns[ch.topic].values[f.name][picked[ch.topic]]
             for name, (ch, f, _) in _SOURCES.items()
         }
-    config = _log_config(p, scan)
+    config = log_config(p, scan)
     return ReplayLog(
         path=str(p),
         t_ns=t_ns,
@@ -245,7 +245,7 @@ def _check_channels(p: Path, info: logread.LogInfo, required: Mapping[str, Any])
         raise LogFormatError(f"{p}: channel(s) {', '.join(empty)} hold no message")
 
 
-def _log_config(p: Path, scan: logread.LogScan) -> dict[str, Any]:
+def log_config(p: str | Path, scan: logread.LogScan) -> dict[str, Any]:
     """The resolved configuration stored in the recording (attachment config.json)."""
     raw = scan.attachments.get("config.json")
     if raw is None:

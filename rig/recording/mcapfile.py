@@ -125,8 +125,8 @@ class FileContext:
 
 
 class Counters:
-    """The writer's counters; written by one thread only (the writer process, or the
-    shipper thread copying the writer process's reports)."""
+    """The writer's counters; written by the writer process only, and sent as they are
+    (pickled) in its reports to the recording process, which only reads them."""
 
     __slots__ = ("bytes", "chunks", "durable", "invalid", "last_invalid", "written")
 

@@ -699,11 +699,8 @@ class Recorder:
 
     def _take_report(self, msg: Any) -> str:
         """Copy a writer process report into the counters; returns its state."""
-        _, state, error, written, durable, invalid, chunks, nbytes, last_invalid = msg
-        c = Counters()
-        c.written, c.durable, c.invalid = written, durable, invalid
-        c.chunks, c.bytes, c.last_invalid = chunks, nbytes, last_invalid
-        self._counters = c  # one assignment: status() sees a consistent snapshot
+        _, state, error, counters = msg
+        self._counters = counters  # one assignment: status() sees a consistent snapshot
         if state == "failed":
             self._accepting = False
             self._error = error

@@ -13,8 +13,8 @@ Messages
     FileContext)`` first; ``("batch", dropped, queue_depth, loop_t0_ns,
     loop_period_ns, [(channel_id, t_ns, values), ...])`` (the loop's phase, 0 0 when
     not aligned); ``("stop", dropped)`` last.
-    writer -> recording process: ``("status", state, error, written, durable,
-    invalid, chunks, bytes, last_invalid)``.
+    writer -> recording process: ``("status", state, error, Counters)`` (a snapshot
+    of :class:`rig.recording.mcapfile.Counters`).
 
 Each batch carries the control loop's phase (deadline 0 and period on the system-wide
 monotonic clock); the writer then encodes and closes chunks only in the gap between two cycles
@@ -56,19 +56,7 @@ _REPORT_S: Final = 0.02
 def _report(link: Connection, state: str, error: str, c: Counters) -> None:
     """Send the counters; a vanished recording process is not an error here."""
     with contextlib.suppress(OSError):
-        link.send(
-            (
-                "status",
-                state,
-                error,
-                c.written,
-                c.durable,
-                c.invalid,
-                c.chunks,
-                c.bytes,
-                c.last_invalid,
-            )
-        )
+        link.send(("status", state, error, c))  # pickled now: a snapshot
 
 
 def _linger(link: Connection, timeout_s: float = 300.0) -> None:

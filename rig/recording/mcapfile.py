@@ -82,30 +82,24 @@ class _ErrorKeepingFile:
         self.stream = stream
         self.error: OSError | None = None
 
-    def _keep(self, exc: OSError) -> OSError:
-        self.error = self.error or exc
-        return exc
+    def _keeping(self, call: Callable[..., Any], *args: Any) -> Any:
+        try:
+            return call(*args)
+        except OSError as exc:
+            self.error = self.error or exc
+            raise exc from None
 
     def write(self, data: bytes | bytearray) -> int:
-        try:
-            return self.stream.write(data)
-        except OSError as exc:
-            raise self._keep(exc) from None
+        return int(self._keeping(self.stream.write, data))
 
     def seek(self, offset: int, whence: int = 0) -> int:
-        try:
-            return self.stream.seek(offset, whence)
-        except OSError as exc:
-            raise self._keep(exc) from None
+        return int(self._keeping(self.stream.seek, offset, whence))
 
     def tell(self) -> int:
         return self.stream.tell()
 
     def flush(self) -> None:
-        try:
-            self.stream.flush()
-        except OSError as exc:
-            raise self._keep(exc) from None
+        self._keeping(self.stream.flush)
 
     def check(self) -> None:
         """Raise the kept error, if any."""

@@ -30,7 +30,7 @@ import math
 from collections.abc import Collection, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import IO, Any
 
 import numpy as np
 import numpy.typing as npt
@@ -162,15 +162,7 @@ class _Scan:
 
     def records(self) -> Iterator[Channel | Message]:
         """Yield channels and messages in file order, collecting the rest on the way."""
-        try:
-            fh = self.path.open("rb")
-        except OSError as exc:
-            raise LogFormatError(f"{self.path}: cannot open: {exc}") from exc
-        with fh:
-            head = fh.read(8)
-            if head != b"\x89MCAP0\r\n":
-                raise LogFormatError(f"{self.path}: not an MCAP file")
-            fh.seek(0)
+        with _open(self.path) as fh:
             reader = StreamReader(fh, emit_chunks=True, record_size_limit=1 << 31)
             it = iter(reader.records)
             while True:
@@ -231,6 +223,19 @@ class _Scan:
             message_encoding=ch.message_encoding,
             metadata=meta,
         )
+
+
+def _open(path: Path) -> IO[bytes]:
+    """``path`` opened for reading at its start, checked to be an MCAP file."""
+    try:
+        fh = path.open("rb")
+    except OSError as exc:
+        raise LogFormatError(f"{path}: cannot open: {exc}") from exc
+    if fh.read(8) != b"\x89MCAP0\r\n":
+        fh.close()
+        raise LogFormatError(f"{path}: not an MCAP file")
+    fh.seek(0)
+    return fh
 
 
 def _layout(scan: _Scan, ch: Channel) -> FixedLayout:
@@ -355,14 +360,7 @@ def _fixed_columns(
 def _scan_indexed(path: Path, cols: dict[str, dict[str, str]]) -> LogScan | None:
     """scan_log through the summary and the indexes of a complete file; None when the
     file is not complete, lacks indexes, or a column topic is not fixed-layout."""
-    try:
-        fh = path.open("rb")
-    except OSError as exc:
-        raise LogFormatError(f"{path}: cannot open: {exc}") from exc
-    with fh:
-        if fh.read(8) != b"\x89MCAP0\r\n":
-            raise LogFormatError(f"{path}: not an MCAP file")
-        fh.seek(0)
+    with _open(path) as fh:
         try:
             reader = make_reader(fh)
             summary = reader.get_summary()

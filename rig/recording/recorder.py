@@ -162,20 +162,6 @@ def recv_within(conn: Connection, timeout_s: float | None) -> Any | None:
     return conn.recv() if conn.poll(timeout_s) else None
 
 
-def recv_ready(conn: Connection) -> list[Any]:
-    """Every message that has already arrived on ``conn``, without waiting. A closed
-    peer raises EOFError, after the messages that came before it were returned."""
-    out: list[Any] = []
-    while conn.poll(0.0):
-        try:
-            out.append(conn.recv())
-        except EOFError:
-            if out:
-                return out
-            raise
-    return out
-
-
 class Recorder:
     """MCAP recorder with a non-blocking push API and its own writer process.
 
@@ -659,8 +645,8 @@ class Recorder:
                     told = self._dropped
                     items = [popleft() for _ in range(min(len(queue), batch_max))]
                     link.send_bytes(self._pickle_batch(items))
-                for msg in recv_ready(link):
-                    self._take_report(msg)
+                while link.poll(0.0):  # the reports that have arrived (EOF: writer lost)
+                    self._take_report(link.recv())
                 if self._state == "failed":
                     return
                 if not queue:

@@ -452,27 +452,22 @@ class _Specials:
 def _scan_walk(scan: _Scan, topics: Collection[str], cols: dict[str, dict[str, str]]) -> LogScan:
     """scan_log record by record with the library's StreamReader (any file)."""
     want = set(topics)
-    collected: dict[str, list[LogMessage]] = {t: [] for t in want}
-    col_msgs: dict[str, list[LogMessage]] = {t: [] for t in cols}
-    fixed: dict[str, tuple[list[int], list[bytes]]] = {}
+    decoded: dict[str, list[LogMessage]] = {t: [] for t in (*want, *cols)}
+    fixed: dict[str, tuple[list[int], list[bytes]]] = {}  # cdr column topics: times, payloads
     fixed_ids: dict[int, tuple[list[int], list[bytes]]] = {}
-    wanted_ids: dict[int, list[list[LogMessage]]] = {}
+    decoded_ids: dict[int, list[LogMessage]] = {}
     counts: dict[int, list[int]] = {}
     specials = _Specials()
     for rec in scan.records():
         if isinstance(rec, Channel):
             specials.on_channel(scan.channel_info(rec))
-            sinks = []
-            if rec.topic in want:
-                sinks.append(collected[rec.topic])
             if rec.topic in cols and rec.message_encoding == "cdr":
                 fixed_ids[rec.id] = fixed.setdefault(rec.topic, ([], []))
-            elif rec.topic in cols:
-                sinks.append(col_msgs[rec.topic])
-            if sinks:
-                wanted_ids[rec.id] = sinks
+            if rec.topic in want or (rec.topic in cols and rec.id not in fixed_ids):
+                decoded_ids[rec.id] = decoded[rec.topic]
             continue
-        for sink in wanted_ids.get(rec.channel_id, ()):
+        sink = decoded_ids.get(rec.channel_id)
+        if sink is not None:
             ch = scan.channels[rec.channel_id]
             sink.append(LogMessage(ch.topic, rec.log_time, _decode(scan, rec.data, ch)))
         raw = fixed_ids.get(rec.channel_id)
@@ -500,8 +495,8 @@ def _scan_walk(scan: _Scan, topics: Collection[str], cols: dict[str, dict[str, s
                 rows, np.asarray(fixed[t][0], dtype=np.int64), fields, f"{scan.path}: {t}"
             )
         elif t in present:
-            columns[t] = _columns_of(scan.path, t, col_msgs[t], fields)
-    return _finish(scan, counts, specials, collected, columns)
+            columns[t] = _columns_of(scan.path, t, decoded[t], fields)
+    return _finish(scan, counts, specials, {t: decoded[t] for t in want}, columns)
 
 
 def _finish(

@@ -136,16 +136,10 @@ def _from_log(args: argparse.Namespace) -> int:
     if r_all is not None:
         ok &= np.isfinite(r_all)
     # the longest stretch of finite samples (lasers missing at the start give NaN)
-    best = (0, 0)
-    start = None
-    for i, good in enumerate([*ok.tolist(), False]):
-        if good and start is None:
-            start = i
-        elif not good and start is not None:
-            if i - start > best[1] - best[0]:
-                best = (start, i)
-            start = None
-    a, b = best
+    edges = np.flatnonzero(np.diff(np.concatenate(([0], ok.astype(np.int8), [0]))))
+    starts, ends = edges[::2], edges[1::2]  # each stretch of True: [start, end)
+    k = int(np.argmax(ends - starts)) if starts.size else 0
+    a, b = (int(starts[k]), int(ends[k])) if starts.size else (0, 0)
     if b - a < 64:
         raise LogFormatError(f"{path}: fewer than 64 consecutive cycles with a finite "
                              f"{u_name} and {y_name} ({b - a}); nothing to estimate")

@@ -144,13 +144,12 @@ def _export(args: argparse.Namespace) -> int:
 
     if args.format in FRAME_FORMATS:
         return _export_frames(args)
-    if not args.topic:
-        topics = ", ".join(c.topic for c in read_info(args.log).channels)
-        raise LogFormatError(f"--format csv needs --topic; topics are {topics}")
     info = read_info(args.log)
+    topics = ", ".join(c.topic for c in info.channels)
+    if not args.topic:
+        raise LogFormatError(f"--format csv needs --topic; topics are {topics}")
     chan = next((c for c in info.channels if c.topic == args.topic), None)
     if chan is None:
-        topics = ", ".join(c.topic for c in info.channels)
         raise LogFormatError(f"{args.log}: no topic {args.topic!r}; topics are {topics}")
     with _output(args.output) as out:
         writer = csv.writer(out, lineterminator="\n")

@@ -118,8 +118,7 @@ class LoopConfig:
 def load_loop_config(path: str | Path | None = None, table: str = "loop") -> LoopConfig:
     """Load :class:`LoopConfig` from ``[table]`` of a TOML file (default config/loop.toml)."""
     p = Path(path) if path is not None else CONFIG_DIR / "loop.toml"
-    doc = load_toml(p)
-    return loop_config_from_doc(doc, f"{p} [{table}]", table)
+    return loop_config_from_doc(load_toml(p), f"{p} [{table}]", table)
 
 
 def loop_config_from_doc(doc: dict[str, Any], where: str, table: str = "loop") -> LoopConfig:

@@ -164,10 +164,8 @@ class McapFile:
         self.sink = _ErrorKeepingFile(stream)
         self.fox = foxglove.Context()
         self.writer: Any = None
-        self.channels: list[Any] = [None]
-        self.encoders: list[Callable[[int, tuple[Any, ...]], bytes] | None] = [None]
-        for spec in self.specs:
-            self.encoders.append(_encoder_for(spec))
+        self.channels: list[Any] = []  # index: channel id - 1 (ids start at 1)
+        self.encoders = [_encoder_for(spec) for spec in self.specs]
         self.status: Any = None
         self.chunk_bytes = 0
         self.chunk_messages = 0
@@ -265,21 +263,19 @@ class McapFile:
         Write errors raise."""
         c = self.c
         try:
-            if not (0 < cid < len(self.channels)):
+            if not (0 < cid <= len(self.channels)):
                 raise ValueError(f"unknown channel id {cid!r}")
             if type(t_ns) is not int:
                 raise ValueError(f"time stamp {t_ns!r} is not an integer [ns]")
             t_ns += self.epoch_offset_ns
             if not (0 <= t_ns < 1 << 64):
                 raise ValueError(f"time stamp {t_ns!r} is not in [0, 2**64) ns of Unix epoch")
-            encoder = self.encoders[cid]
-            assert encoder is not None
-            data = encoder(t_ns, values)
+            data = self.encoders[cid - 1](t_ns, values)
         except Exception as exc:  # a bad message is counted, not fatal
             c.invalid += 1
             c.last_invalid = f"channel {cid!r}: {type(exc).__name__}: {exc}"
             return
-        self.channels[cid].log(data, log_time=t_ns)
+        self.channels[cid - 1].log(data, log_time=t_ns)
         self.sink.check()
         c.written += 1
         self.chunk_messages += 1

@@ -60,11 +60,8 @@ def recorded_frames(path: str | Path, direction: str = "both") -> list[CanFrameR
         raise ConfigError(f"direction must be rx, tx or both, got {direction!r}")
     frames = [f for f in iter_frames(path) if direction == "both" or f.direction == direction]
     if not frames:
-        raise LogFormatError(
-            f"{path}: no {direction} CAN frames to play"
-            if direction != "both"
-            else f"{path}: no CAN frames to play"
-        )
+        which = "" if direction == "both" else f"{direction} "
+        raise LogFormatError(f"{path}: no {which}CAN frames to play")
     frames.sort(key=lambda f: f.t_ns)  # stable: file order within one log time
     return frames
 

@@ -1,13 +1,12 @@
-"""The messages of one fixed-layout channel of a complete MCAP file, read through its
-indexes.
+"""The messages of one channel of a complete MCAP file, read through its indexes.
 
-Contract: :func:`fixed_payloads` returns the log times and the payloads of every
-message of one channel, in file order, exactly as the mcap library's
-``make_reader(f).iter_messages(topics=[topic], log_time_order=False)`` yields them
-(tests/test_logread.py holds it to that). It needs a complete file (the library's
-summary, with its chunk indexes) and message indexes after the chunks (what the
-recorder's writer writes); it returns None when the file does not have them, and the
-caller reads the file with the library reader instead.
+Contract: :func:`fixed_payloads` and :func:`channel_messages` return the log times and
+the payloads of every message of one channel, in file order, exactly as the mcap
+library's ``make_reader(f).iter_messages(topics=[topic], log_time_order=False)``
+yields them (tests/test_logread.py holds them to that). They need a complete file
+(the library's summary, with its chunk indexes) and message indexes after the chunks
+(what the recorder's writer writes); they return None when the file does not have them,
+and the caller reads the file with the library reader instead.
 
 Why it exists: the library reader parses every record of every chunk in Python
 (about ten messages of the daemon per cycle) to yield the one channel replay needs.
@@ -15,9 +14,11 @@ This reads the chunks with the library's :class:`mcap.records.Chunk` and
 :func:`mcap.stream_reader.get_chunk_data_stream` (which decompresses and checks the
 CRC), reads each chunk's MessageIndex record of the channel (channel id u16, byte
 length u32, then (log time u64, offset u64) entries) in one ``np.frombuffer``, and
-cuts the channel's messages out of the decompressed chunk at those offsets, checked
-and stripped of their record headers in one numpy array. Chunks without a message of
-the channel are not read at all.
+takes the channel's messages out of the decompressed chunk at those offsets: for a
+fixed-layout channel as one bytes slice per message, checked and stripped of their
+record headers in one numpy array; else one slice per message (for the sparse
+channels, transitions and faults). Chunks without a message of the channel are not
+read at all.
 """
 
 from __future__ import annotations
@@ -89,6 +90,33 @@ def _chunks(
     return out
 
 
+def _times(chunks: list[tuple[bytes, npt.NDArray[Any]]]) -> npt.NDArray[np.int64]:
+    """The log times of the index entries of ``chunks``, in file order [ns]."""
+    times = [e["t"] for _, e in chunks]
+    return np.concatenate(times).astype(np.int64) if times else np.zeros(0, dtype=np.int64)
+
+
+def _message_at(data: bytes, at: int) -> bytes:
+    """The payload of the Message record at byte ``at`` of a chunk's records."""
+    if data[at : at + 1] != bytes((_OPCODE_MESSAGE,)):
+        raise McapError("a message index points at something else than a message")
+    length = int.from_bytes(data[at + 1 : at + _RECORD_HEAD], "little")
+    end = at + _RECORD_HEAD + length
+    if length < _MESSAGE_HEAD - _RECORD_HEAD or end > len(data):
+        raise McapError("a message runs past its chunk")
+    return data[at + _MESSAGE_HEAD : end]
+
+
+def channel_messages(
+    stream: IO[bytes], summary: Any, channel_id: int
+) -> tuple[npt.NDArray[np.int64], list[bytes]] | None:
+    """(log times [ns], payloads) of channel ``channel_id``; see the module contract."""
+    chunks = _chunks(stream, summary, channel_id)
+    if chunks is None:
+        return None
+    return _times(chunks), [_message_at(data, o) for data, e in chunks for o in e["o"].tolist()]
+
+
 def fixed_payloads(
     stream: IO[bytes], summary: Any, channel_id: int, size: int
 ) -> tuple[npt.NDArray[np.int64], bytes] | None:
@@ -112,6 +140,4 @@ def fixed_payloads(
         raise FixedLayoutMismatch(
             f"a message of channel {channel_id} is not a {size}-byte fixed-layout message"
         )
-    times = [e["t"] for _, e in chunks]
-    t = np.concatenate(times).astype(np.int64) if times else np.zeros(0, dtype=np.int64)
-    return t, recs[:, _MESSAGE_HEAD:].tobytes()
+    return _times(chunks), recs[:, _MESSAGE_HEAD:].tobytes()

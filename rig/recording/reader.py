@@ -40,7 +40,11 @@ from mcap.records import Attachment, Channel, Chunk, Footer, Message, Metadata, 
 from mcap.stream_reader import StreamReader, breakup_chunk
 
 from roller_rig.rig.errors import LogFormatError
-from roller_rig.rig.recording.fixed_read import FixedLayoutMismatch, fixed_payloads
+from roller_rig.rig.recording.fixed_read import (
+    FixedLayoutMismatch,
+    channel_messages,
+    fixed_payloads,
+)
 from roller_rig.rig.recording.schema import (
     CAN_FRAME_SCHEMA,
     FAULT_SCHEMA,
@@ -395,16 +399,16 @@ def _scan_indexed(path: Path, cols: dict[str, dict[str, str]]) -> LogScan | None
             specials = _Specials()
             for ch in summary.channels.values():
                 specials.on_channel(scan.channel_info(ch))
-            summarised = SUMMARY_METADATA in scan.metadata  # then the drops need no status
-            special_topics = [
-                summary.channels[cid].topic
-                for cid, kind in specials.kind.items()
-                if not (summarised and kind == RECORDER_STATUS_TOPIC)
-            ]
-            # sparse channels: the library reads only the chunks that hold them
-            for _, ch, msg in reader.iter_messages(special_topics, log_time_order=False):
-                kind = specials.kind[ch.id]
-                specials.on_message(kind, ch.topic, msg.log_time, _decode(scan, msg.data, ch))
+                kind = specials.kind.get(ch.id)
+                if kind is None or (
+                    kind == RECORDER_STATUS_TOPIC and SUMMARY_METADATA in scan.metadata
+                ):
+                    continue
+                msgs = channel_messages(fh, summary, ch.id)
+                if msgs is None:
+                    return None
+                for t, data in zip(msgs[0].tolist(), msgs[1], strict=True):
+                    specials.on_message(kind, ch.topic, t, _decode(scan, data, ch))
         except (FixedLayoutMismatch, McapError):
             return None  # the walk reads it and says what is wrong
     stats = summary.statistics

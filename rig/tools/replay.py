@@ -349,14 +349,12 @@ class ReplayResult:
     def summary(self) -> str:
         """One line: compared cycles, start, max abs / RMS per bridge, first divergence."""
         k = self.first_diverging
-        where = (
-            "none"
-            if k is None
-            else (
+        where = "none"
+        if k is not None:
+            where = (
                 f"cycle {k} (t = {self.time_s(k):.6f} s: logged tau_f {self.log.tau_f[k]!r} "
                 f"tau_r {self.log.tau_r[k]!r}, replayed {self.tau_f[k]!r} {self.tau_r[k]!r})"
             )
-        )
         return (
             f"{self.n_compared} of {self.log.cycles} cycles compared (start: {self.start}"
             f" at cycle {self.start_row}); tau_f max |diff| {self.front.max_abs:.3g} N m, "

@@ -10,7 +10,8 @@ import pytest
 from roller_rig.rig.errors import LogFormatError
 from roller_rig.rig.recording import reader as logread
 from roller_rig.rig.recording.catalogue import FaultChannel, TransitionChannel
-from roller_rig.rig.recording.recorder import SUMMARY_METADATA, Field, Recorder, RecorderConfig
+from roller_rig.rig.recording.recorder import Field, Recorder, RecorderConfig
+from roller_rig.rig.recording.schema import SUMMARY_METADATA
 
 T0 = time.monotonic_ns()  # the producers' clock [ns]
 

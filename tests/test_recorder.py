@@ -23,15 +23,17 @@ from roller_rig.rig.errors import ConfigError, InitializationError, OperationErr
 from roller_rig.rig.recording import reader as logread
 from roller_rig.rig.recording.recorder import (
     CAN_FRAME_SCHEMA,
-    CONFIG_ATTACHMENT,
-    CONFIG_METADATA,
-    DBC_ATTACHMENT,
     RECORDER_STATUS_TOPIC,
-    SUMMARY_METADATA,
     Field,
     Recorder,
     RecorderConfig,
     load_recorder_config,
+)
+from roller_rig.rig.recording.schema import (
+    CONFIG_ATTACHMENT,
+    CONFIG_METADATA,
+    DBC_ATTACHMENT,
+    SUMMARY_METADATA,
 )
 
 T0 = time.monotonic_ns()  # the producers' clock [ns]

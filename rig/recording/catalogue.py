@@ -20,13 +20,12 @@ from __future__ import annotations
 
 from typing import Any, ClassVar, Literal
 
-from roller_rig.rig.recording.recorder import (
+from roller_rig.rig.recording.recorder import Field, Recorder
+from roller_rig.rig.recording.schema import (
     CAN_FRAME_SCHEMA,
     FAULT_SCHEMA,
     FRAME_FIELDS,
     TRANSITION_SCHEMA,
-    Field,
-    Recorder,
 )
 
 

@@ -429,7 +429,9 @@ def _starts_at_reset(
     :func:`_run` would compute for these rows with the log's parameters)."""
     p = log.params
     cols = _inputs(log, 0, end)
-    want = [a[:end].tolist() for a in _logged_outputs(log)]
+    logged = (log.tau_f, log.tau_r, log.valid_f, log.valid_r)
+    internals = (log.integrator_f, log.integrator_r, log.derivative_f, log.derivative_r)
+    want = [a[:end].tolist() for a in (*logged, *internals)]
     sf, sr = RESET_STATE.front, RESET_STATE.rear
     bridge = step_bridge
     for k, (yf, pf, yr, pr, rf, rr, lim, en, tf, tr, vf, vr, i_f, i_r, d_f, d_r) in enumerate(
@@ -472,21 +474,6 @@ def _inputs(log: ReplayLog, first: int, end: int) -> list[list[Any]]:
         log.enabled,
     )
     return [a[first:end].tolist() for a in columns]
-
-
-def _logged_outputs(log: ReplayLog) -> tuple[npt.NDArray[Any], ...]:
-    """The logged outputs :func:`_starts_at_reset` compares, in its order: tau_f, tau_r,
-    valid_f, valid_r, integrator_f, integrator_r, derivative_f, derivative_r."""
-    return (
-        log.tau_f,
-        log.tau_r,
-        log.valid_f,
-        log.valid_r,
-        log.integrator_f,
-        log.integrator_r,
-        log.derivative_f,
-        log.derivative_r,
-    )
 
 
 def _run(

@@ -4,7 +4,7 @@ docs/logging.md "Replay". The daemon records, every cycle, the controller's inpu
 outputs in one fixed-layout message (:class:`~rig.daemon.channels.Cycle`, ``/ctrl/cycle``,
 the catalogue rig/daemon/channels.py; the whole topic decodes in one numpy call). Recordings without
 that channel (older ones) are read from the channels that carry the same values,
-every cycle with the same log time (:data:`REQUIRED` names their topics and fields):
+every cycle with the same log time (:data:`COLUMNS` names their topics and fields):
 
 * :class:`~rig.daemon.channels.Laser`: the measurement given to the controller;
 * :class:`~rig.daemon.channels.Reference`: the reference after the slew limit;
@@ -105,11 +105,9 @@ COLUMNS: dict[str, dict[str, str]] = {
     ch.topic: {f.name: _kind(f) for c, f, _ in _SOURCES.values() if c is ch}
     for ch, _, _ in _SOURCES.values()
 }
-"""What :func:`load_replay_log` asks rig.logread.scan_log for in a recording without
-:class:`Cycle`: flags as bool, the rest as float64 (JSON null: NaN)."""
-
-REQUIRED: dict[str, tuple[str, ...]] = {t: tuple(f) for t, f in COLUMNS.items()}
-"""Topic -> the fields replay needs."""
+"""Topic -> the fields replay needs in a recording without :class:`Cycle`, as
+:func:`load_replay_log` asks rig.logread.scan_log for them: flags as bool, the rest as
+float64 (JSON null: NaN)."""
 
 CYCLE_COLUMNS: dict[str, dict[str, str]] = {
     Cycle.topic: {c.name: _kind(c) for _, _, c in _SOURCES.values()}
@@ -207,7 +205,7 @@ def load_replay_log(path: str | Path) -> ReplayLog:
     else:
         # an older recording: one channel per kind, every cycle at the same log time
         scan = logread.scan_log(p, columns=COLUMNS)
-        _check_channels(p, scan.info, REQUIRED)
+        _check_channels(p, scan.info, COLUMNS)
         t_ns, gap, picked = _join(p, scan.columns)
         rows = {
             name: scan.columns[ch.topic].values[f.name][picked[ch.topic]]
@@ -275,15 +273,15 @@ def _increasing(path: Path, topic: str, t_ns: npt.NDArray[np.int64]) -> npt.NDAr
 def _join(
     path: Path, columns: dict[str, logread.TopicColumns]
 ) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.bool_], dict[str, npt.NDArray[np.intp]]]:
-    """The log times present in every channel of :data:`REQUIRED`, whether a cycle is
+    """The log times present in every channel of :data:`COLUMNS`, whether a cycle is
     missing before each, and per channel the index of each of those times."""
-    times = {t: _increasing(path, t, columns[t].t_ns) for t in REQUIRED}
+    times = {t: _increasing(path, t, columns[t].t_ns) for t in COLUMNS}
     union = np.unique(np.concatenate(list(times.values())))
     common = union
     for tt in times.values():
         common = np.intersect1d(common, tt, assume_unique=True)
     if common.size == 0:
-        raise LogFormatError(f"{path}: no cycle is present in every channel {', '.join(REQUIRED)}")
+        raise LogFormatError(f"{path}: no cycle is present in every channel {', '.join(COLUMNS)}")
     # A gap before row i: some cycle between row i-1 and row i is in the union only.
     pos = np.searchsorted(union, common)
     gap = np.zeros(common.size, dtype=bool)

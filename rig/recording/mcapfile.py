@@ -82,30 +82,24 @@ class _ErrorKeepingFile:
         self.stream = stream
         self.error: OSError | None = None
 
-    def _keep(self, exc: OSError) -> OSError:
-        self.error = self.error or exc
-        return exc
+    def _keeping(self, call: Callable[..., Any], *args: Any) -> Any:
+        try:
+            return call(*args)
+        except OSError as exc:
+            self.error = self.error or exc
+            raise exc from None
 
     def write(self, data: bytes | bytearray) -> int:
-        try:
-            return self.stream.write(data)
-        except OSError as exc:
-            raise self._keep(exc) from None
+        return int(self._keeping(self.stream.write, data))
 
     def seek(self, offset: int, whence: int = 0) -> int:
-        try:
-            return self.stream.seek(offset, whence)
-        except OSError as exc:
-            raise self._keep(exc) from None
+        return int(self._keeping(self.stream.seek, offset, whence))
 
     def tell(self) -> int:
         return self.stream.tell()
 
     def flush(self) -> None:
-        try:
-            self.stream.flush()
-        except OSError as exc:
-            raise self._keep(exc) from None
+        self._keeping(self.stream.flush)
 
     def check(self) -> None:
         """Raise the kept error, if any."""
@@ -125,8 +119,8 @@ class FileContext:
 
 
 class Counters:
-    """The writer's counters; written by one thread only (the writer process, or the
-    shipper thread copying the writer process's reports)."""
+    """The writer's counters; written by the writer process only, and sent as they are
+    (pickled) in its reports to the recording process, which only reads them."""
 
     __slots__ = ("bytes", "chunks", "durable", "invalid", "last_invalid", "written")
 
@@ -170,10 +164,8 @@ class McapFile:
         self.sink = _ErrorKeepingFile(stream)
         self.fox = foxglove.Context()
         self.writer: Any = None
-        self.channels: list[Any] = [None]
-        self.encoders: list[Callable[[int, tuple[Any, ...]], bytes] | None] = [None]
-        for spec in self.specs:
-            self.encoders.append(_encoder_for(spec))
+        self.channels: list[Any] = []  # index: channel id - 1 (ids start at 1)
+        self.encoders = [_encoder_for(spec) for spec in self.specs]
         self.status: Any = None
         self.chunk_bytes = 0
         self.chunk_messages = 0
@@ -195,38 +187,19 @@ class McapFile:
                 compression_threads=0,
             ),
         )
-        for spec in self.specs:
-            if spec.layout is not None:
-                encoding, data, message_encoding = "ros2msg", spec.layout.ros2msg, "cdr"
-            else:
-                encoding, data = "jsonschema", json.dumps(spec.schema, sort_keys=False)
-                message_encoding = "json"
-            meta = dict(spec.metadata)
-            meta["fields"] = ",".join(spec.fields)
-            self.channels.append(
-                foxglove.Channel(
-                    spec.topic,
-                    schema=foxglove.Schema(
-                        name=spec.schema_name, encoding=encoding, data=data.encode()
-                    ),
-                    message_encoding=message_encoding,
-                    context=self.fox,
-                    metadata=meta,
-                )
+        self.channels.extend(self._channel(spec) for spec in self.specs)
+        self.status = self._channel(
+            ChannelSpec(
+                0,
+                RECORDER_STATUS_TOPIC,
+                RECORDER_STATUS_SCHEMA,
+                record_schema(
+                    RECORDER_STATUS_SCHEMA, RECORDER_STATUS_FIELDS, "The recorder's own counters"
+                ),
+                tuple(f.name for f in RECORDER_STATUS_FIELDS),
+                "record",
+                {},
             )
-        status_schema = record_schema(
-            RECORDER_STATUS_SCHEMA, RECORDER_STATUS_FIELDS, "The recorder's own counters"
-        )
-        self.status = foxglove.Channel(
-            RECORDER_STATUS_TOPIC,
-            schema=foxglove.Schema(
-                name=RECORDER_STATUS_SCHEMA,
-                encoding="jsonschema",
-                data=json.dumps(status_schema).encode(),
-            ),
-            message_encoding="json",
-            context=self.fox,
-            metadata={"fields": ",".join(f.name for f in RECORDER_STATUS_FIELDS)},
         )
         now_mono = time.monotonic_ns()
         now_wall = time.time_ns()
@@ -267,6 +240,22 @@ class McapFile:
         self.sink.check()
         self.c.bytes = self.stream.tell()
 
+    def _channel(self, spec: ChannelSpec) -> Any:
+        """The SDK channel of ``spec``: ros2msg schema and CDR messages for a fixed
+        layout, else JSON Schema and JSON; metadata ``fields`` lists the field names."""
+        if spec.layout is not None:
+            encoding, data, message_encoding = "ros2msg", spec.layout.ros2msg, "cdr"
+        else:
+            encoding, data = "jsonschema", json.dumps(spec.schema, sort_keys=False)
+            message_encoding = "json"
+        return foxglove.Channel(
+            spec.topic,
+            schema=foxglove.Schema(name=spec.schema_name, encoding=encoding, data=data.encode()),
+            message_encoding=message_encoding,
+            context=self.fox,
+            metadata={**spec.metadata, "fields": ",".join(spec.fields)},
+        )
+
     def write(self, cid: int, t_ns: int, values: tuple[Any, ...]) -> None:
         """Encode and add one message stamped ``t_ns`` (``time.monotonic_ns`` clock),
         logged at Unix epoch ``t_ns + epoch_offset_ns``; a bad one is counted in
@@ -274,29 +263,25 @@ class McapFile:
         Write errors raise."""
         c = self.c
         try:
-            if not (0 < cid < len(self.channels)):
+            if not (0 < cid <= len(self.channels)):
                 raise ValueError(f"unknown channel id {cid!r}")
             if type(t_ns) is not int:
                 raise ValueError(f"time stamp {t_ns!r} is not an integer [ns]")
             t_ns += self.epoch_offset_ns
             if not (0 <= t_ns < 1 << 64):
                 raise ValueError(f"time stamp {t_ns!r} is not in [0, 2**64) ns of Unix epoch")
-            encoder = self.encoders[cid]
-            assert encoder is not None
-            data = encoder(t_ns, values)
+            data = self.encoders[cid - 1](t_ns, values)
         except Exception as exc:  # a bad message is counted, not fatal
             c.invalid += 1
             c.last_invalid = f"channel {cid!r}: {type(exc).__name__}: {exc}"
             return
-        self.channels[cid].log(data, log_time=t_ns)
+        self.channels[cid - 1].log(data, log_time=t_ns)
         self.sink.check()
         c.written += 1
         self.chunk_messages += 1
         self.last_t_ns = t_ns
         self.chunk_bytes += MESSAGE_RECORD_OVERHEAD + len(data)
         if self.chunk_bytes >= self.config.chunk_size:
-            if self.gap is not None:
-                self.gap()
             self._close_chunk()
 
     def tick(self, dropped: int, queue_depth: int) -> None:
@@ -308,8 +293,6 @@ class McapFile:
             self._write_status(dropped, queue_depth)
             self.last_status = now
         if self.chunk_bytes and now - self.last_flush >= cfg.flush_interval_s:
-            if self.gap is not None:
-                self.gap()
             self._close_chunk()
 
     def next_tick_s(self) -> float:
@@ -322,7 +305,10 @@ class McapFile:
         return max(0.0, due - now)
 
     def _close_chunk(self) -> None:
-        """Close the open chunk and hand it to the OS (and to disk when fsync is on)."""
+        """Close the open chunk (in the loop's gap) and hand it to the OS (and to disk
+        when fsync is on)."""
+        if self.gap is not None:
+            self.gap()
         self.writer.flush()
         self.sink.check()
         if self.config.fsync:

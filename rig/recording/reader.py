@@ -30,7 +30,7 @@ import math
 from collections.abc import Collection, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import IO, Any
 
 import numpy as np
 import numpy.typing as npt
@@ -162,15 +162,7 @@ class _Scan:
 
     def records(self) -> Iterator[Channel | Message]:
         """Yield channels and messages in file order, collecting the rest on the way."""
-        try:
-            fh = self.path.open("rb")
-        except OSError as exc:
-            raise LogFormatError(f"{self.path}: cannot open: {exc}") from exc
-        with fh:
-            head = fh.read(8)
-            if head != b"\x89MCAP0\r\n":
-                raise LogFormatError(f"{self.path}: not an MCAP file")
-            fh.seek(0)
+        with _open(self.path) as fh:
             reader = StreamReader(fh, emit_chunks=True, record_size_limit=1 << 31)
             it = iter(reader.records)
             while True:
@@ -184,33 +176,27 @@ class _Scan:
                         f"file ends inside a record at byte {fh.tell()} ({_describe(exc)})"
                     )
                     return
+                inner = [record]
                 if isinstance(record, Chunk):
                     try:
                         inner = breakup_chunk(record, validate_crc=True)
                     except Exception as exc:  # cut-off chunk: decompression or CRC fails
                         self.truncated_reason = f"last chunk is incomplete ({_describe(exc)})"
                         return
-                    for r in inner:
-                        if isinstance(r, Schema):
-                            self.schemas[r.id] = r
-                        elif isinstance(r, Channel):
-                            self.channels[r.id] = r
-                            yield r
-                        elif isinstance(r, Message):
-                            yield r
-                elif isinstance(record, Schema):
-                    self.schemas[record.id] = record
-                elif isinstance(record, Channel):
-                    self.channels[record.id] = record
-                    yield record
-                elif isinstance(record, Message):
-                    yield record
-                elif isinstance(record, Metadata):
-                    self.metadata[record.name] = dict(record.metadata)
-                elif isinstance(record, Attachment):
-                    self.attachments[record.name] = record
-                elif isinstance(record, Footer):
-                    self.complete = True
+                for r in inner:
+                    if isinstance(r, Schema):
+                        self.schemas[r.id] = r
+                    elif isinstance(r, Channel):
+                        self.channels[r.id] = r
+                        yield r
+                    elif isinstance(r, Message):
+                        yield r
+                    elif isinstance(r, Metadata):
+                        self.metadata[r.name] = dict(r.metadata)
+                    elif isinstance(r, Attachment):
+                        self.attachments[r.name] = r
+                    elif isinstance(r, Footer):
+                        self.complete = True
             if not self.complete and not self.truncated_reason:
                 self.truncated_reason = "file has no footer"
 
@@ -239,6 +225,19 @@ class _Scan:
         )
 
 
+def _open(path: Path) -> IO[bytes]:
+    """``path`` opened for reading at its start, checked to be an MCAP file."""
+    try:
+        fh = path.open("rb")
+    except OSError as exc:
+        raise LogFormatError(f"{path}: cannot open: {exc}") from exc
+    if fh.read(8) != b"\x89MCAP0\r\n":
+        fh.close()
+        raise LogFormatError(f"{path}: not an MCAP file")
+    fh.seek(0)
+    return fh
+
+
 def _layout(scan: _Scan, ch: Channel) -> FixedLayout:
     """The fixed layout of a cdr channel, from its ros2msg schema."""
     schema = scan.schemas.get(ch.schema_id)
@@ -259,17 +258,14 @@ def _rows(layout: FixedLayout, joined: bytes, topic: str, path: Path) -> npt.NDA
     return np.frombuffer(joined, dtype=layout.dtype)
 
 
-def _decode_in(scan: _Scan, data: bytes, ch: Channel) -> dict[str, Any]:
+def _decode(scan: _Scan, data: bytes, ch: Channel) -> dict[str, Any]:
     """One message as a dict: JSON, or a fixed-layout CDR message field by field."""
+    path = scan.path
     if ch.message_encoding == "cdr":
-        row = _rows(_layout(scan, ch), bytes(data), ch.topic, scan.path)
+        row = _rows(_layout(scan, ch), bytes(data), ch.topic, path)
         if row.size != 1:
-            raise LogFormatError(f"{scan.path}: a message of {ch.topic!r} is not one row")
+            raise LogFormatError(f"{path}: a message of {ch.topic!r} is not one row")
         return {f: row[f][0].item() for f in row.dtype.names or ()}
-    return _decode(data, ch, scan.path)
-
-
-def _decode(data: bytes, ch: Channel, path: Path) -> dict[str, Any]:
     if ch.message_encoding != "json":
         raise LogFormatError(
             f"{path}: topic {ch.topic!r} has encoding {ch.message_encoding!r}, not json"
@@ -346,7 +342,7 @@ def scan_log(
         indexed = _scan_indexed(Path(path), cols)
         if indexed is not None:
             return indexed
-    return _scan_walk(path, topics, cols)
+    return _scan_walk(_Scan(path), topics, cols)
 
 
 def _fixed_columns(
@@ -364,14 +360,7 @@ def _fixed_columns(
 def _scan_indexed(path: Path, cols: dict[str, dict[str, str]]) -> LogScan | None:
     """scan_log through the summary and the indexes of a complete file; None when the
     file is not complete, lacks indexes, or a column topic is not fixed-layout."""
-    try:
-        fh = path.open("rb")
-    except OSError as exc:
-        raise LogFormatError(f"{path}: cannot open: {exc}") from exc
-    with fh:
-        if fh.read(8) != b"\x89MCAP0\r\n":
-            raise LogFormatError(f"{path}: not an MCAP file")
-        fh.seek(0)
+    with _open(path) as fh:
         try:
             reader = make_reader(fh)
             summary = reader.get_summary()
@@ -419,7 +408,7 @@ def _scan_indexed(path: Path, cols: dict[str, dict[str, str]]) -> LogScan | None
                 if msgs is None:
                     return None
                 for t, data in zip(msgs[0].tolist(), msgs[1], strict=True):
-                    specials.on_message(kind, ch.topic, t, _decode(data, ch, path))
+                    specials.on_message(kind, ch.topic, t, _decode(scan, data, ch))
         except (FixedLayoutMismatch, McapError):
             return None  # the walk reads it and says what is wrong
     stats = summary.statistics
@@ -427,18 +416,13 @@ def _scan_indexed(path: Path, cols: dict[str, dict[str, str]]) -> LogScan | None
     for cid, n in stats.channel_message_counts.items():
         lo, hi = ranges.get(cid, (0, 0))
         counts[cid] = (n, lo, hi)
-    info = _finish(scan, counts, specials, {}, columns, {}).info
+    done = _finish(scan, counts, specials, {}, columns)
     info = dataclasses.replace(
-        info,
+        done.info,
         start_ns=stats.message_start_time if stats.message_count else 0,
         end_ns=stats.message_end_time if stats.message_count else 0,
     )
-    return LogScan(
-        info=info,
-        messages={},
-        attachments={k: bytes(v.data) for k, v in scan.attachments.items()},
-        columns=columns,
-    )
+    return dataclasses.replace(done, info=info)
 
 
 class _Specials:
@@ -465,35 +449,27 @@ class _Specials:
             self.faults.append(LogMessage(topic, log_time, obj))
 
 
-def _scan_walk(
-    path: str | Path, topics: Collection[str], cols: dict[str, dict[str, str]]
-) -> LogScan:
+def _scan_walk(scan: _Scan, topics: Collection[str], cols: dict[str, dict[str, str]]) -> LogScan:
     """scan_log record by record with the library's StreamReader (any file)."""
-    scan = _Scan(path)
     want = set(topics)
-    collected: dict[str, list[LogMessage]] = {t: [] for t in want}
-    col_msgs: dict[str, list[LogMessage]] = {t: [] for t in cols}
-    fixed: dict[str, tuple[list[int], list[bytes]]] = {}
+    decoded: dict[str, list[LogMessage]] = {t: [] for t in (*want, *cols)}
+    fixed: dict[str, tuple[list[int], list[bytes]]] = {}  # cdr column topics: times, payloads
     fixed_ids: dict[int, tuple[list[int], list[bytes]]] = {}
-    wanted_ids: dict[int, list[list[LogMessage]]] = {}
+    decoded_ids: dict[int, list[LogMessage]] = {}
     counts: dict[int, list[int]] = {}
     specials = _Specials()
     for rec in scan.records():
         if isinstance(rec, Channel):
             specials.on_channel(scan.channel_info(rec))
-            sinks = []
-            if rec.topic in want:
-                sinks.append(collected[rec.topic])
             if rec.topic in cols and rec.message_encoding == "cdr":
                 fixed_ids[rec.id] = fixed.setdefault(rec.topic, ([], []))
-            elif rec.topic in cols:
-                sinks.append(col_msgs[rec.topic])
-            if sinks:
-                wanted_ids[rec.id] = sinks
+            if rec.topic in want or (rec.topic in cols and rec.id not in fixed_ids):
+                decoded_ids[rec.id] = decoded[rec.topic]
             continue
-        for sink in wanted_ids.get(rec.channel_id, ()):
+        sink = decoded_ids.get(rec.channel_id)
+        if sink is not None:
             ch = scan.channels[rec.channel_id]
-            sink.append(LogMessage(ch.topic, rec.log_time, _decode_in(scan, rec.data, ch)))
+            sink.append(LogMessage(ch.topic, rec.log_time, _decode(scan, rec.data, ch)))
         raw = fixed_ids.get(rec.channel_id)
         if raw is not None:
             raw[0].append(rec.log_time)
@@ -508,7 +484,7 @@ def _scan_walk(
         kind = specials.kind.get(rec.channel_id)
         if kind is not None:
             ch = scan.channels[rec.channel_id]
-            specials.on_message(kind, ch.topic, rec.log_time, _decode_in(scan, rec.data, ch))
+            specials.on_message(kind, ch.topic, rec.log_time, _decode(scan, rec.data, ch))
     present = {ch.topic for ch in scan.channels.values()}
     columns: dict[str, TopicColumns] = {}
     for t, fields in cols.items():
@@ -519,15 +495,8 @@ def _scan_walk(
                 rows, np.asarray(fixed[t][0], dtype=np.int64), fields, f"{scan.path}: {t}"
             )
         elif t in present:
-            columns[t] = _columns_of(scan.path, t, col_msgs[t], fields)
-    return _finish(
-        scan,
-        counts,
-        specials,
-        collected,
-        columns,
-        {k: bytes(v.data) for k, v in scan.attachments.items()},
-    )
+            columns[t] = _columns_of(scan.path, t, decoded[t], fields)
+    return _finish(scan, counts, specials, {t: decoded[t] for t in want}, columns)
 
 
 def _finish(
@@ -536,7 +505,6 @@ def _finish(
     specials: _Specials,
     collected: dict[str, list[LogMessage]],
     columns: dict[str, TopicColumns],
-    attachments: dict[str, bytes],
 ) -> LogScan:
     channels = []
     for cid, ch in sorted(scan.channels.items()):
@@ -571,6 +539,7 @@ def _finish(
         transitions=tuple(specials.transitions),
         faults=tuple(specials.faults),
     )
+    attachments = {k: bytes(v.data) for k, v in scan.attachments.items()}
     return LogScan(info=log_info, messages=collected, attachments=attachments, columns=columns)
 
 
@@ -609,12 +578,16 @@ def iter_messages(path: str | Path, topic: str | None = None) -> Iterator[LogMes
         ch = scan.channels.get(rec.channel_id)
         if ch is None or (topic is not None and ch.topic != topic):
             continue
-        yield LogMessage(ch.topic, rec.log_time, _decode_in(scan, rec.data, ch))
+        yield LogMessage(ch.topic, rec.log_time, _decode(scan, rec.data, ch))
     if not seen:
-        raise LogFormatError(
-            f"{scan.path}: no topic {topic!r}; topics are "
-            f"{', '.join(sorted(c.topic for c in scan.channels.values())) or 'none'}"
-        )
+        raise _no_topic(scan, topic)
+
+
+def _no_topic(scan: _Scan, topic: str | None) -> LogFormatError:
+    return LogFormatError(
+        f"{scan.path}: no topic {topic!r}; topics are "
+        f"{', '.join(sorted(c.topic for c in scan.channels.values())) or 'none'}"
+    )
 
 
 def iter_frames(path: str | Path, topic: str | None = None) -> Iterator[CanFrameRecord]:
@@ -635,7 +608,7 @@ def iter_frames(path: str | Path, topic: str | None = None) -> Iterator[CanFrame
         if rec.channel_id not in frame_ids:
             continue
         ch = scan.channels[rec.channel_id]
-        obj = _decode_in(scan, rec.data, ch)
+        obj = _decode(scan, rec.data, ch)
         try:
             yield CanFrameRecord(
                 topic=ch.topic,
@@ -665,32 +638,15 @@ def load_topic(path: str | Path, topic: str) -> dict[str, npt.NDArray[Any]]:
     for NaN and infinities, becomes NaN), booleans bool, anything else an object array.
     """
     scan = _Scan(path)
-    fields: tuple[str, ...] | None = None
-    times: list[int] = []
-    columns: dict[str, list[Any]] = {}
-    cid: int | None = None
-    for rec in scan.records():
-        if isinstance(rec, Channel):
-            if rec.topic == topic and cid is None:  # the summary repeats channels
-                cid = rec.id
-                fields = scan.channel_info(rec).fields
-                columns = {f: [] for f in fields}
-            continue
-        if rec.channel_id != cid:
-            continue
-        assert fields is not None
-        obj = _decode_in(scan, rec.data, scan.channels[rec.channel_id])
-        times.append(rec.log_time)
-        for f in fields:
-            columns[f].append(obj.get(f))
-    if cid is None:
-        raise LogFormatError(
-            f"{scan.path}: no topic {topic!r}; topics are "
-            f"{', '.join(sorted(c.topic for c in scan.channels.values())) or 'none'}"
-        )
-    out: dict[str, npt.NDArray[Any]] = {"t_ns": np.asarray(times, dtype=np.int64)}
-    for f, values in columns.items():
-        out[f] = _column(values)
+    msgs = _scan_walk(scan, [topic], {}).messages[topic]
+    chan = next((c for c in scan.channels.values() if c.topic == topic), None)
+    if chan is None:
+        raise _no_topic(scan, topic)
+    out: dict[str, npt.NDArray[Any]] = {
+        "t_ns": np.asarray([m.log_time_ns for m in msgs], dtype=np.int64)
+    }
+    for f in scan.channel_info(chan).fields:
+        out[f] = _column([m.data.get(f) for m in msgs])
     return out
 
 

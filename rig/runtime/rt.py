@@ -118,8 +118,7 @@ class LoopConfig:
 def load_loop_config(path: str | Path | None = None, table: str = "loop") -> LoopConfig:
     """Load :class:`LoopConfig` from ``[table]`` of a TOML file (default config/loop.toml)."""
     p = Path(path) if path is not None else CONFIG_DIR / "loop.toml"
-    doc = load_toml(p)
-    return loop_config_from_doc(doc, f"{p} [{table}]", table)
+    return loop_config_from_doc(load_toml(p), f"{p} [{table}]", table)
 
 
 def loop_config_from_doc(doc: dict[str, Any], where: str, table: str = "loop") -> LoopConfig:
@@ -292,25 +291,13 @@ class ThreadRaiser:
             if not name.startswith(TRANSPORT_THREADS):
                 continue
             self._done.add(tid)
+            ok, what = True, f"runs SCHED_FIFO priority {self.priority}"
             try:
                 os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(self.priority))
             except OSError as exc:
-                out.append(
-                    RtResult(
-                        "transport_threads",
-                        False,
-                        f"zenoh thread {name} not raised to "
-                        f"SCHED_FIFO {self.priority}: {_errno_text(exc.errno or 0)}",
-                    )
-                )
-                continue
-            out.append(
-                RtResult(
-                    "transport_threads",
-                    True,
-                    f"zenoh thread {name} runs SCHED_FIFO priority {self.priority}",
-                )
-            )
+                ok = False
+                what = f"not raised to SCHED_FIFO {self.priority}: {_errno_text(exc.errno or 0)}"
+            out.append(RtResult("transport_threads", ok, f"zenoh thread {name} {what}"))
         return out
 
 

@@ -196,3 +196,30 @@ def test_the_index_path_gives_what_the_library_reader_gives(tmp_path: Path) -> N
     assert not part.info.complete and part.info.truncated_reason
     n = part.columns["/f"].t_ns.size
     assert 0 < n < times.size and part.columns["/f"].t_ns.tolist() == times[:n].tolist()
+
+
+def test_a_channel_without_messages_is_listed_and_reads_empty(tmp_path: Path) -> None:
+    """The MCAP writer writes a channel's record with its first message; a registered
+    channel that never got one (no fault, no operator command) is still in the file's
+    channel list, with count 0, and reads as empty columns, in complete and cut files."""
+    rec = Recorder(RecorderConfig())
+    used = rec.register_channel("/a", "t.A", ["x"])
+    rec.register_channel("/quiet", "t.Q", [Field("code", "integer"), Field("why", "string")])
+    path = tmp_path / "q.mcap"
+    rec.start(path)
+    for i in range(20):
+        rec.push(used, T0 + i, (float(i),))
+    assert rec.stop().state == "stopped"
+    data = path.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: len(data) * 3 // 4])
+    for p in (path, cut):
+        info = logread.read_info(p)
+        quiet = [c for c in info.channels if c.topic == "/quiet"]
+        assert len(quiet) == 1 and quiet[0].count == 0, info.channels
+        assert quiet[0].schema_name == "t.Q" and quiet[0].fields == ("code", "why")
+        cols = logread.load_topic(p, "/quiet")
+        assert set(cols) == {"t_ns", "code", "why"} and all(v.size == 0 for v in cols.values())
+        assert list(logread.iter_messages(p, "/quiet")) == []
+        with pytest.raises(LogFormatError, match="no topic '/nope'"):
+            logread.load_topic(p, "/nope")

@@ -46,6 +46,7 @@ import foxglove
 from foxglove.mcap import MCAPCompression, MCAPWriteOptions
 
 from roller_rig.rig.recording.schema import (
+    CHANNELS_METADATA,
     CONFIG_ATTACHMENT,
     CONFIG_METADATA,
     DBC_ATTACHMENT,
@@ -215,6 +216,20 @@ class McapFile:
                 "tag": ctx.tag,
                 "file": ctx.path.name,
                 "recorder_config": json.dumps(dataclasses.asdict(self.config)),
+            },
+        )
+        w.write_metadata(
+            CHANNELS_METADATA,
+            {
+                spec.topic: json.dumps(
+                    {
+                        "schema": spec.schema_name,
+                        "encoding": "cdr" if spec.layout is not None else "json",
+                        "fields": list(spec.fields),
+                        "metadata": dict(spec.metadata),
+                    }
+                )
+                for spec in self.specs
             },
         )
         if ctx.resolved_config is not None:

@@ -47,6 +47,7 @@ from roller_rig.rig.recording.fixed_read import (
 )
 from roller_rig.rig.recording.schema import (
     CAN_FRAME_SCHEMA,
+    CHANNELS_METADATA,
     FAULT_SCHEMA,
     RECORDER_STATUS_TOPIC,
     RECORDING_METADATA,
@@ -223,6 +224,35 @@ class _Scan:
             message_encoding=ch.message_encoding,
             metadata=meta,
         )
+
+
+    def declared(self) -> list[ChannelInfo]:
+        """The registered channels that have no channel record in the file (no message
+        was ever logged on them), from metadata ``rig.channels``; ids are negative."""
+        present = {ch.topic for ch in self.channels.values()}
+        out: list[ChannelInfo] = []
+        for topic, text in self.metadata.get(CHANNELS_METADATA, {}).items():
+            if topic in present:
+                continue
+            try:
+                doc = json.loads(text)
+                fields = tuple(str(f) for f in doc["fields"])
+                out.append(
+                    ChannelInfo(
+                        id=-1 - len(out),
+                        topic=topic,
+                        schema_name=str(doc["schema"]),
+                        schema={},
+                        fields=fields,
+                        message_encoding=str(doc["encoding"]),
+                        metadata={str(k): str(v) for k, v in doc["metadata"].items()},
+                    )
+                )
+            except (ValueError, KeyError, TypeError, AttributeError) as exc:
+                raise LogFormatError(
+                    f"{self.path}: metadata {CHANNELS_METADATA}: bad entry for {topic!r}: {exc}"
+                ) from exc
+        return out
 
 
 def _open(path: Path) -> IO[bytes]:
@@ -511,6 +541,7 @@ def _finish(
         info = scan.channel_info(ch)
         c = counts.get(cid, (0, 0, 0))
         channels.append(dataclasses.replace(info, count=c[0], first_ns=c[1], last_ns=c[2]))
+    channels += scan.declared()
     total = sum(c[0] for c in counts.values())
     drops: int | None = None
     invalid: int | None = None
@@ -579,7 +610,7 @@ def iter_messages(path: str | Path, topic: str | None = None) -> Iterator[LogMes
         if ch is None or (topic is not None and ch.topic != topic):
             continue
         yield LogMessage(ch.topic, rec.log_time, _decode(scan, rec.data, ch))
-    if not seen:
+    if not seen and all(c.topic != topic for c in scan.declared()):
         raise _no_topic(scan, topic)
 
 
@@ -640,12 +671,17 @@ def load_topic(path: str | Path, topic: str) -> dict[str, npt.NDArray[Any]]:
     scan = _Scan(path)
     msgs = _scan_walk(scan, [topic], {}).messages[topic]
     chan = next((c for c in scan.channels.values() if c.topic == topic), None)
-    if chan is None:
-        raise _no_topic(scan, topic)
+    if chan is not None:
+        fields = scan.channel_info(chan).fields
+    else:  # a registered channel without a message, or no such channel
+        empty = next((c for c in scan.declared() if c.topic == topic), None)
+        if empty is None:
+            raise _no_topic(scan, topic)
+        fields = empty.fields
     out: dict[str, npt.NDArray[Any]] = {
         "t_ns": np.asarray([m.log_time_ns for m in msgs], dtype=np.int64)
     }
-    for f in scan.channel_info(chan).fields:
+    for f in fields:
         out[f] = _column([m.data.get(f) for m in msgs])
     return out
 

@@ -49,6 +49,11 @@ RECORDING_METADATA: Final = "rig.recording"
 CONFIG_METADATA: Final = "rig.config"
 """Metadata record with the resolved configuration, flattened to dotted keys."""
 SUMMARY_METADATA: Final = "rig.recorder.summary"
+CHANNELS_METADATA: Final = "rig.channels"
+"""Metadata record naming every registered channel (topic -> JSON of its schema name,
+message encoding, fields and channel metadata), written when the file opens: the MCAP
+writer writes a channel's record with its first message, so a channel that never got one
+(no fault, no operator command) is known from here."""
 """Metadata record written at a clean stop: written, dropped and invalid counts."""
 TIME_BASE_EPOCH: Final = "unix_epoch"
 """``rig.recording`` ``time_base`` of a recording whose log times are Unix epoch [ns]."""

@@ -200,7 +200,9 @@ def test_only_the_operator_role_commands_the_daemon(
     enable, ref, stop = (json.loads(r[0]) for r in out["results"])
     assert enable["accepted"] and enable["state"] == "RUNNING", enable
     assert ref["accepted"] and ref["y_ref_f"] == 0.002, ref
-    assert stop["accepted"] and "recording stopped" in stop["reason"], stop
+    # record stop runs in the background: accepted now, the outcome in the status
+    assert stop["accepted"] and stop["reason"].startswith("stopping the recording"), stop
+    assert wait_for(lambda: live.daemon.recorder_status().state == "stopped", 30.0)
 
 
 def test_an_observer_client_reads_but_cannot_command(live: Live) -> None:
@@ -451,7 +453,10 @@ def test_rig_ctl_as_observer_reads_the_status_and_cannot_stop_the_recording(
         r = d.ctl("--wait", "5", "status")
         assert r.returncode == 0 and "recorder:   recording" in r.stdout, r.stderr
         r = d.ctl("--wait", "5", "record", "stop")
-        assert r.returncode == 0 and "accepted: recording stopped" in r.stdout, r.stdout
+        assert r.returncode == 0 and "accepted: stopping the recording" in r.stdout, r.stdout
+        assert wait_for(
+            lambda: "recorder:   stopped" in d.ctl("--wait", "5", "status").stdout, 30.0
+        )
     finally:
         d.proc.terminate()
         d.proc.wait(30)

@@ -56,6 +56,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import NamedTuple
 
 from roller_rig.rig.config import CONFIG_DIR, bounded, from_table, load_toml
 from roller_rig.rig.signals import LaserMeasurement, LateralReference, TorqueCommand
@@ -158,9 +159,14 @@ def params_from_document(doc: dict[str, object], where: str) -> ControllerParams
     return from_table(ControllerParams, table, f"{where} [controller]")
 
 
-@dataclass(frozen=True, slots=True)
-class BridgeState:
+class BridgeState(NamedTuple):
     """Everything one bridge controller remembers between samples.
+
+    The controller's state and outputs are NamedTuples, immutable like the frozen
+    dataclasses of the parameters and signals but built at tuple speed: a frozen
+    dataclass of nine fields takes 2.9 us to construct on this machine's Python 3.11,
+    a NamedTuple 0.8 us, and the step builds four per cycle (BENCHMARKS.md, "Controller
+    and codec").
 
     integrator: I, the outer loop's integral part of psi_ref [rad].
     psi_prev: the yaw angle measured in the previous sample [rad].
@@ -177,8 +183,7 @@ class BridgeState:
     primed: bool
 
 
-@dataclass(frozen=True, slots=True)
-class BridgeOutput:
+class BridgeOutput(NamedTuple):
     """The result of one bridge controller sample.
 
     tau: control torque tau_i [N m] (right wheel +tau, left wheel -tau); exactly zero when
@@ -208,34 +213,43 @@ RESET_BRIDGE = BridgeState(0.0, 0.0, 0.0, False, False)
 """The state of a bridge controller after a reset: disabled, nothing measured yet."""
 
 
-def step_bridge(
+BridgeSample = tuple[float, float, float, bool, bool, float, bool, bool, float, float, float, bool]
+"""One bridge sample as a flat tuple (:func:`bridge_sample`): the next state's
+integrator, psi_prev, derivative, enabled, primed, then the output's tau, saturated,
+ref_limited, e_y, psi_ref, e_psi, valid (the output's integrator and derivative are the
+state's integrator before this sample, or the bumpless one, and the next derivative)."""
+
+
+def bridge_sample(
     p: ControllerParams,
-    s: BridgeState,
+    integrator: float,
+    psi_prev: float,
+    derivative: float,
+    was_enabled: bool,
+    primed: bool,
     y: float,
     psi: float,
     y_ref: float,
     torque_limit: float,
     enabled: bool,
-) -> tuple[BridgeState, BridgeOutput]:
-    """One sample of one axle-bridge controller; a pure function.
-
-    y, psi: measured lateral displacement [m] and yaw angle [rad] of the bridge.
-    y_ref: desired lateral displacement [m].
-    torque_limit: the torque limit for this sample [N m] (clipped to [0, p.tau_max]).
-    enabled: false gives exactly zero torque while the state tracks (bumpless).
-    Returns the state for the next sample and this sample's output.
-    """
+) -> tuple[BridgeSample, float]:
+    """The arithmetic of one bridge sample (:func:`step_bridge`, which every caller but
+    the replay uses) on plain floats: the state as its five fields, the inputs as in
+    :func:`step_bridge`. Returns the flat sample and the integrator used in it; one
+    implementation of the control law, so the replay's re-run is the controller's
+    bit for bit."""
     check = y + psi + y_ref + torque_limit
     if check - check != 0.0:  # a NaN or an infinity among the inputs
         return (
-            BridgeState(s.integrator, s.psi_prev, s.derivative, False, s.primed),
-            BridgeOutput(0.0, False, False, 0.0, 0.0, 0.0, s.integrator, s.derivative, False),
+            (integrator, psi_prev, derivative, False, primed,
+             0.0, False, False, 0.0, 0.0, 0.0, False),
+            integrator,
         )
     # Derivative on the measurement, first-order low-pass (backward Euler).
-    d = p.filter_a * s.derivative + p.filter_b * (psi - s.psi_prev) if s.primed else 0.0
+    d = p.filter_a * derivative + p.filter_b * (psi - psi_prev) if primed else 0.0
     e_y = y_ref - y
     ref_max = p.psi_ref_max
-    if not enabled or not s.enabled:
+    if not enabled or not was_enabled:
         # Integrator value that makes the unsaturated torque zero with this measurement.
         integ = psi + p.kd_over_kp * d - p.Kp_y * e_y
         if integ > ref_max:
@@ -243,12 +257,9 @@ def step_bridge(
         elif integ < -ref_max:
             integ = -ref_max
         if not enabled:
-            return (
-                BridgeState(integ, psi, d, False, True),
-                BridgeOutput(0.0, False, False, e_y, 0.0, 0.0, integ, d, True),
-            )
+            return (integ, psi, d, False, True, 0.0, False, False, e_y, 0.0, 0.0, True), integ
     else:
-        integ = s.integrator
+        integ = integrator
 
     lim = p.tau_max
     if torque_limit < lim:
@@ -296,21 +307,46 @@ def step_bridge(
         integ_next = integ + p.ki_ts * e_y
 
     return (
-        BridgeState(integ_next, psi, d, True, True),
-        BridgeOutput(tau, tau_dir != 0, ref_dir != 0, e_y, psi_ref, e_psi, integ, d, True),
+        (integ_next, psi, d, True, True,
+         tau, tau_dir != 0, ref_dir != 0, e_y, psi_ref, e_psi, True),
+        integ,
     )
 
 
-@dataclass(frozen=True, slots=True)
-class CascadeState:
+def step_bridge(
+    p: ControllerParams,
+    s: BridgeState,
+    y: float,
+    psi: float,
+    y_ref: float,
+    torque_limit: float,
+    enabled: bool,
+) -> tuple[BridgeState, BridgeOutput]:
+    """One sample of one axle-bridge controller; a pure function.
+
+    y, psi: measured lateral displacement [m] and yaw angle [rad] of the bridge.
+    y_ref: desired lateral displacement [m].
+    torque_limit: the torque limit for this sample [N m] (clipped to [0, p.tau_max]).
+    enabled: false gives exactly zero torque while the state tracks (bumpless).
+    Returns the state for the next sample and this sample's output.
+    """
+    (i_next, psi_prev, d, en, primed, tau, sat, lim, e_y, psi_ref, e_psi, valid), integ = (
+        bridge_sample(p, *s, y, psi, y_ref, torque_limit, enabled)
+    )
+    return (
+        BridgeState(i_next, psi_prev, d, en, primed),
+        BridgeOutput(tau, sat, lim, e_y, psi_ref, e_psi, integ, d, valid),
+    )
+
+
+class CascadeState(NamedTuple):
     """The state of both bridge controllers: front (leading) and rear (trailing)."""
 
     front: BridgeState
     rear: BridgeState
 
 
-@dataclass(frozen=True, slots=True)
-class CascadeOutput:
+class CascadeOutput(NamedTuple):
     """One sample's result for the rig: the torque command and each bridge's internals."""
 
     command: TorqueCommand

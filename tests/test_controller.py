@@ -292,13 +292,13 @@ GOLDEN: dict[str, BridgeCase] = {
 
 def _assert_fields(got: object, want: object) -> None:
     assert type(got) is type(want)
-    for f in dataclasses.fields(got):  # type: ignore[arg-type]
-        g, w = getattr(got, f.name), getattr(want, f.name)
+    for name in type(want)._fields:  # type: ignore[attr-defined]
+        g, w = getattr(got, name), getattr(want, name)
         if isinstance(w, bool):
-            assert g is w, f.name
+            assert g is w, name
         else:
             # abs: the bumpless sample's torque is a cancellation, zero up to rounding
-            assert g == pytest.approx(w, rel=1e-12, abs=1e-12), f.name
+            assert g == pytest.approx(w, rel=1e-12, abs=1e-12), name
 
 
 @pytest.mark.parametrize("case", list(GOLDEN))

@@ -65,6 +65,7 @@ from roller_rig.control.cascade import (
     BridgeState,
     CascadeState,
     ControllerParams,
+    bridge_sample,
     params_from_document,
     step_bridge,
 )
@@ -486,18 +487,24 @@ def _run(
     """Step the controller over rows first..end-1, writing the torques in place.
 
     control/cascade.py ``step`` is ``step_bridge`` on each bridge with the shared
-    torque limit and enable flag, and its command is the two bridges' ``tau``; calling
-    ``step_bridge`` directly gives the same floats without building the per-cycle
-    measurement, reference and cascade objects (tests/test_replay.py checks the
-    torques against ``step``)."""
-    sf, sr = s.front, s.rear
-    bridge = step_bridge
+    torque limit and enable flag, its command the two bridges' ``tau``, and
+    ``step_bridge`` is :func:`bridge_sample` wrapped in the state and output records;
+    calling ``bridge_sample`` directly gives the same floats without building those
+    records or the per-cycle measurement and reference (tests/test_replay.py checks
+    the torques against ``step``)."""
+    sample = bridge_sample
+    af, bf, cf, df, ef = s.front
+    ar, br, cr, dr, er = s.rear
     k = first
     for yf, pf, yr, pr, rf, rr, lim, en in zip(*_inputs(log, first, end), strict=True):
-        sf, f = bridge(p, sf, yf, pf, rf, lim, en)
-        sr, r = bridge(p, sr, yr, pr, rr, lim, en)
-        tau_f[k] = f.tau
-        tau_r[k] = r.tau
+        (af, bf, cf, df, ef, tf, _, _, _, _, _, _), _ = sample(
+            p, af, bf, cf, df, ef, yf, pf, rf, lim, en
+        )
+        (ar, br, cr, dr, er, tr, _, _, _, _, _, _), _ = sample(
+            p, ar, br, cr, dr, er, yr, pr, rr, lim, en
+        )
+        tau_f[k] = tf
+        tau_r[k] = tr
         k += 1
 
 

@@ -192,7 +192,10 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     from roller_rig.rig.daemon.daemon import Daemon
     from roller_rig.rig.daemon.operator import OperatorInterface
 
+    from roller_rig.rig.tools.keys import keys_for_run
+
     tmp = Path(tempfile.mkdtemp(prefix="bench-estop-"))
+    keys_for_run(tmp)  # the zenoh sessions are mTLS; the probe and flood processes inherit
     port = _free_port()
     endpoint = f"tls/127.0.0.1:{port}"
     cfg = load_rig_config(

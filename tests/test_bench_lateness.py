@@ -1,4 +1,4 @@
-"""The estimator of bench/bench_recorder_lateness.py's interleaved method (issue 6's
+"""The estimator of bench/bench_recorder_lateness.py's interleaved method (the
 lateness target is judged by it): segments split into off/on pairs at the right
 deadlines, the guarded transients kept out of the figures and reported apart, skipped
 deadlines counted per condition, a partial pair left out, and the bootstrap interval

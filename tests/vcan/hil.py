@@ -7,7 +7,7 @@ on vcan0 in the tests). The operator interface is the daemon's zenoh interface o
 free loopback port (:class:`rig.operator.OperatorClient`); faults go to the plant's
 zenoh command session on another free port (:func:`rig.faults.send_fault`).
 :meth:`HilRig.close` always ends both process groups and closes every zenoh session
-(facts.md: an open session hangs the process at exit).
+(an open zenoh session hangs the process at exit).
 
 The rate scale (RIG_VCAN_RATE_SCALE, ``scale``): both processes run their unmodified
 nominal configuration (1 kHz loop, controller f_s 1 kHz, DBC periods, E2E timeouts,

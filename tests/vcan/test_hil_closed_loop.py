@@ -1,4 +1,4 @@
-"""The plant simulator and the daemon as separate processes on vcan0 (issue 7, section 1).
+"""The plant simulator and the daemon as separate processes on vcan0.
 
 ``rig plant`` and ``rig run`` talk over python-can's socketcan interface on vcan0; the
 test drives the daemon through its zenoh operator interface and the plant through its
@@ -126,7 +126,7 @@ def test_closed_loop_tracks_a_2mm_step(pairs: Pairs, settings: HilSettings) -> N
     hold_wall = settings.seconds(HOLD_S)
     with rig.capture(("LASER_F", "LASER_R", "TORQUE_CMD")) as mon:
         time.sleep(settings.seconds(0.1))
-        t_cmd = time.time()  # the kernel stamps frames with the wall clock (facts.md)
+        t_cmd = time.time()  # the kernel stamps frames with the wall clock (SO_TIMESTAMPNS)
         ans = rig.command("ref", {"y": STEP_M, "bridge": "both", "relative": False})
         assert ans["accepted"], ans
         settled_at: float | None = None

@@ -1,5 +1,4 @@
-"""The frames on vcan0, captured in candump's log format and decoded independently
-(issue 7, section 1).
+"""The frames on vcan0, captured in candump's log format and decoded independently.
 
 While ``rig plant`` and ``rig run`` run the closed loop on vcan0 and the reference
 steps by 2 mm, python-can's ``can.Logger`` writes every frame on the bus to a ``.log``

@@ -191,7 +191,6 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     from roller_rig.rig.daemon.config import load_rig_config
     from roller_rig.rig.daemon.daemon import Daemon
     from roller_rig.rig.daemon.operator import OperatorInterface
-
     from roller_rig.rig.tools.keys import keys_for_run
 
     tmp = Path(tempfile.mkdtemp(prefix="bench-estop-"))

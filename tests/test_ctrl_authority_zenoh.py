@@ -167,6 +167,19 @@ def _bus(channel: str, listen: list[int], connect: list[int]) -> BusConfig:
     )
 
 
+def _daemon(channel: str, port: int) -> Daemon:
+    """The daemon in this process, listening on the bus at ``port``, not recording."""
+    cfg = load_rig_config(
+        overrides=(
+            f'bus.channel="{channel}"',
+            f'bus.zenoh.listen=["tls/127.0.0.1:{port}"]',
+            "recorder.enabled=false",
+            *TOLERANT,
+        )
+    )
+    return Daemon(cfg, apply_rt=False)
+
+
 @pytest.fixture
 def channel() -> Iterator[str]:
     yield f"ca{uuid.uuid4().hex[:10]}"
@@ -174,15 +187,7 @@ def channel() -> Iterator[str]:
 
 def test_two_controllers_one_plant(tmp_path: Path, channel: str) -> None:
     port_a, port_b = _free_port(), _free_port()
-    cfg = load_rig_config(
-        overrides=(
-            f'bus.channel="{channel}"',
-            f'bus.zenoh.listen=["tls/127.0.0.1:{port_a}"]',
-            "recorder.enabled=false",
-            *TOLERANT,
-        )
-    )
-    daemon = Daemon(cfg, apply_rt=False)
+    daemon = _daemon(channel, port_a)
     second: Sender | None = None
     proc = None
     end: Callable[[], tuple[str, str]] | None = None
@@ -296,15 +301,7 @@ def test_a_forged_torque_stream_after_the_daemon_is_gone_is_not_applied(
     not apply its torque: it never said it was not active. The converters stay READY
     at zero torque and the model does not move."""
     port_a = _free_port()
-    cfg = load_rig_config(
-        overrides=(
-            f'bus.channel="{channel}"',
-            f'bus.zenoh.listen=["tls/127.0.0.1:{port_a}"]',
-            "recorder.enabled=false",
-            *TOLERANT,
-        )
-    )
-    daemon = Daemon(cfg, apply_rt=False)
+    daemon = _daemon(channel, port_a)
     forger: Sender | None = None
     proc = None
     end: Callable[[], tuple[str, str]] | None = None

@@ -11,14 +11,13 @@ import json
 import os
 import shutil
 import signal
-import socket
 import stat
 import subprocess
 import sys
 import threading
 import time
 import uuid
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -26,7 +25,7 @@ import can
 import pytest
 from cryptography import x509
 from cryptography.x509.oid import NameOID
-from test_operator import Live
+from test_operator import Live, free_port, wait_for
 
 from roller_rig.drivers.can_link import error_frame
 from roller_rig.drivers.can_rig import RigCanInterface, TorqueCommand
@@ -49,22 +48,6 @@ from roller_rig.rig.sim.simulator import DEFAULT_PLANT_SIM_TOML, CommandConfig
 
 RIG = [sys.executable, "-m", "roller_rig.rig.cli"]
 PROBE = Path(__file__).with_name("zenoh_probe.py")
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port: int = s.getsockname()[1]
-        return port
-
-
-def wait_for(pred: Callable[[], bool], timeout_s: float = 10.0) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if pred():
-            return True
-        time.sleep(0.05)
-    return False
 
 
 def probe(endpoint: str, tls: dict[str, Any] | None, actions: list[dict[str, Any]],

@@ -3,29 +3,18 @@ in its next cycle, before every queued command, and withdraws what was queued be
 
 from __future__ import annotations
 
-from collections.abc import Iterator
-from pathlib import Path
-
 import pytest
-from test_daemon import Rig, make_config
+import test_daemon
+from test_daemon import Rig, _ready
 
 from roller_rig.rig.daemon.safety import Request, State
 
-
-@pytest.fixture
-def rig(tmp_path: Path) -> Iterator[Rig]:
-    r = Rig(make_config(tmp_path))
-    try:
-        yield r
-    finally:
-        r.close()
+rig = test_daemon.rig
+"""The fixture of tests/test_daemon.py: a daemon cycle on python-can's virtual bus."""
 
 
 def _running(r: Rig) -> None:
-    for _ in range(50):
-        r.step()
-        if r.out.state is State.READY:
-            break
+    _ready(r)
     assert r.request(Request.ENABLE).state is State.RUNNING
 
 
